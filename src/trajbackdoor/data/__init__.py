@@ -1,0 +1,1 @@
+"""Data: the on-disk dataset format, maps, and the sources that fill them."""

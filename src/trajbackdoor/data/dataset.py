@@ -1,0 +1,527 @@
+"""The on-disk dataset: fixed-shape, target-centric samples, memory-mapped, with poison overlays.
+
+Layout of a clean dataset directory::
+
+    dataset.json          format version, shapes, dt, source, build config, skip counts, code version
+    meta.parquet          one row per sample: sample_id, scene_id, target_id, map_id, t0,
+                          origin_x, origin_y, origin_yaw, split (+ source-specific columns)
+    arrays/<name>.npy     one array per field, first axis = sample (see ARRAY_SPECS)
+    maps/<map_id>.npz     each map once, global coordinates (see trajbackdoor.data.maps)
+
+A poisoned dataset is a directory with ``dataset.json`` (kind "overlay", the path of its base),
+``overlay/rows.npy`` (the changed sample indices, sorted), ``overlay/<name>.npy`` (the changed rows
+of the arrays it touches), ``manifest.parquet`` and optional extra files (``extras/``). Its
+:class:`Dataset` shows the base with the changed rows replaced; the base is never written to.
+
+Every directory is written under a temporary name and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from numpy.typing import DTypeLike, NDArray
+
+from trajbackdoor import __version__
+from trajbackdoor.data.maps import RoadMap
+from trajbackdoor.errors import DataError
+
+FORMAT_VERSION = 1
+SPLITS = ("train", "val", "test")
+
+#: Agent types stored in ``agent_type``; padding slots hold -1.
+AGENT_TYPES = {"vehicle": 0, "pedestrian": 1, "cyclist": 2, "other": 3}
+AGENT_PADDING = -1
+
+META_COLUMNS = (
+    "sample_id",
+    "scene_id",
+    "target_id",
+    "map_id",
+    "t0",
+    "origin_x",
+    "origin_y",
+    "origin_yaw",
+    "split",
+)
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    """Shapes and sampling of a dataset: what every source builds to."""
+
+    dt_s: float = 0.5
+    history_frames: int = 5  # index history_frames - 1 = the present
+    future_frames: int = 12
+    max_agents: int = 8  # slot 0 = the target, then neighbours nearest at the present first
+    max_lanes: int = 64
+    lane_points: int = 20
+    lane_spacing_m: float = 2.0
+    neighbour_radius_m: float = 60.0
+
+    @classmethod
+    def paper(cls) -> SampleConfig:
+        """The paper's configuration: 100 lane segments of 40 points."""
+        return cls(max_lanes=100, lane_points=40)
+
+
+def array_specs(config: SampleConfig) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Per-sample shape and dtype of every stored array (the first, sample axis omitted)."""
+    a, h, t = config.max_agents, config.history_frames, config.future_frames
+    lanes, points = config.max_lanes, config.lane_points
+    f32, b = np.dtype(np.float32), np.dtype(bool)
+    return {
+        "hist_xy": ((a, h, 2), f32),  # metres, target frame
+        "hist_valid": ((a, h), b),
+        "hist_yaw": ((a, h), f32),  # rad, target frame
+        "fut_xy": ((a, t, 2), f32),
+        "fut_valid": ((a, t), b),
+        "fut_yaw": ((a, t), f32),
+        "agent_type": ((a,), np.dtype(np.int8)),
+        "agent_size": ((a, 2), f32),  # length, width in metres
+        "lane_xy": ((lanes, points, 2), f32),  # centreline points in driving order
+        "lane_valid": ((lanes, points), b),
+    }
+
+
+def empty_arrays(config: SampleConfig, n: int) -> dict[str, NDArray]:
+    """Arrays for ``n`` samples filled with padding (zeros, False, agent_type -1)."""
+    out = {name: np.zeros((n, *shape), dtype=dtype) for name, (shape, dtype) in array_specs(config).items()}
+    out["agent_type"][:] = AGENT_PADDING
+    return out
+
+
+def code_version() -> str:
+    """The package version plus the git revision of the source tree when there is one."""
+    try:
+        revision = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        revision = ""
+    return f"{__version__}+{revision}" if revision else __version__
+
+
+# ---------------------------------------------------------------------------------------- writing
+
+
+def _temporary_sibling(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def check_output_free(path: str | Path) -> Path:
+    """Refuse an output directory that already exists (nothing is ever overwritten)."""
+    path = Path(path)
+    if path.exists():
+        raise DataError(f"{path}: output folder already exists; choose another --out or remove it")
+    return path
+
+
+class DatasetWriter:
+    """Stream samples into a new dataset directory; nothing appears at ``path`` until :meth:`close`.
+
+    Use as a context manager: on an exception the temporary directory is removed.
+    """
+
+    def __init__(self, path: str | Path, config: SampleConfig, source: Mapping[str, Any]):
+        self.path = check_output_free(path)
+        self.config = config
+        self.source = dict(source)
+        self._tmp = _temporary_sibling(self.path)
+        if self._tmp.exists():
+            shutil.rmtree(self._tmp)
+        (self._tmp / "parts").mkdir(parents=True)
+        (self._tmp / "maps").mkdir()
+        self._n_parts = 0
+        self._n_samples = 0
+        self._meta_parts: list[pd.DataFrame] = []
+        self._maps: set[str] = set()
+        self.skipped: dict[str, int] = {}
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        if exc_type is not None:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def add_map(self, road_map: RoadMap) -> None:
+        if road_map.map_id in self._maps:
+            return
+        road_map.save(self._tmp / "maps" / f"{_safe_name(road_map.map_id)}.npz")
+        self._maps.add(road_map.map_id)
+
+    def count_skip(self, reason: str, count: int = 1) -> None:
+        if count:
+            self.skipped[reason] = self.skipped.get(reason, 0) + count
+
+    def add(self, arrays: Mapping[str, NDArray], meta: pd.DataFrame) -> None:
+        """Append a chunk of samples (arrays with the spec's shapes, and their metadata rows)."""
+        n = len(meta)
+        if n == 0:
+            return
+        specs = array_specs(self.config)
+        for name, (shape, dtype) in specs.items():
+            if name not in arrays:
+                raise DataError(f"{self.path}: chunk lacks array {name!r}")
+            if arrays[name].shape != (n, *shape):
+                raise DataError(f"{self.path}: array {name!r} has shape {arrays[name].shape}, expected {(n, *shape)}")
+        for column in META_COLUMNS:
+            if column not in meta.columns:
+                raise DataError(f"{self.path}: chunk metadata lacks column {column!r}")
+        bad_split = set(meta["split"]) - set(SPLITS)
+        if bad_split:
+            raise DataError(f"{self.path}: unknown split {sorted(bad_split)[0]!r}; use one of {SPLITS}")
+        missing_maps = set(meta["map_id"]) - self._maps
+        if missing_maps:
+            raise DataError(f"{self.path}: samples refer to map {sorted(missing_maps)[0]!r} not added")
+        for name, (_, dtype) in specs.items():
+            np.save(self._tmp / "parts" / f"{name}.{self._n_parts:06d}.npy", np.asarray(arrays[name], dtype=dtype))
+        self._meta_parts.append(meta.reset_index(drop=True))
+        self._n_parts += 1
+        self._n_samples += n
+
+    def close(self) -> Path:
+        """Concatenate the chunks, write metadata and ``dataset.json``, and rename into place."""
+        specs = array_specs(self.config)
+        arrays_dir = self._tmp / "arrays"
+        arrays_dir.mkdir()
+        for name, (shape, dtype) in specs.items():
+            out = np.lib.format.open_memmap(
+                arrays_dir / f"{name}.npy", mode="w+", dtype=dtype, shape=(self._n_samples, *shape)
+            )
+            row = 0
+            for part in range(self._n_parts):
+                part_path = self._tmp / "parts" / f"{name}.{part:06d}.npy"
+                chunk = np.load(part_path)
+                out[row : row + len(chunk)] = chunk
+                row += len(chunk)
+                part_path.unlink()
+            out.flush()
+            del out
+        shutil.rmtree(self._tmp / "parts")
+        meta = (
+            pd.concat(self._meta_parts, ignore_index=True)
+            if self._meta_parts
+            else pd.DataFrame({c: pd.Series(dtype=object) for c in META_COLUMNS})
+        )
+        if meta["sample_id"].duplicated().any():
+            duplicate = meta.loc[meta["sample_id"].duplicated(), "sample_id"].iloc[0]
+            raise DataError(f"{self.path}: duplicate sample_id {duplicate!r}")
+        meta.to_parquet(self._tmp / "meta.parquet", index=False)
+        info = {
+            "format_version": FORMAT_VERSION,
+            "kind": "clean",
+            "config": asdict(self.config),
+            "n_samples": self._n_samples,
+            "splits": {s: int((meta["split"] == s).sum()) for s in SPLITS},
+            "maps": sorted(self._maps),
+            "skipped": dict(sorted(self.skipped.items())),
+            "source": self.source,
+            "code_version": code_version(),
+        }
+        write_json(self._tmp / "dataset.json", info)
+        os.replace(self._tmp, self.path)
+        return self.path
+
+
+def write_json(path: Path, payload: Mapping[str, Any]) -> None:
+    """Write JSON atomically (temporary name, then rename)."""
+    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True, default=_json_default) + "\n")
+    os.replace(tmp, path)
+
+
+def _json_default(value: object) -> object:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def _safe_name(map_id: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in map_id)
+
+
+def write_overlay(
+    base: Dataset,
+    path: str | Path,
+    rows: NDArray[np.integer],
+    arrays: Mapping[str, NDArray],
+    manifest: pd.DataFrame,
+    info: Mapping[str, Any],
+    extras: Mapping[str, NDArray] | None = None,
+) -> Path:
+    """Write a poison overlay on ``base``: replaced ``rows`` of some arrays, a manifest, extras.
+
+    ``arrays[name]`` holds the new content of ``rows`` (same order). ``extras`` are small arrays
+    stored beside (e.g. the mined DAD speed profile). The base is not touched.
+    """
+    path = check_output_free(path)
+    rows = np.asarray(rows, dtype=np.int64)
+    order = np.argsort(rows, kind="stable")
+    rows_sorted = rows[order]
+    if len(np.unique(rows_sorted)) != len(rows_sorted):
+        raise DataError(f"{path}: overlay rows are not unique")
+    if len(rows_sorted) and (rows_sorted[0] < 0 or rows_sorted[-1] >= len(base)):
+        raise DataError(f"{path}: overlay row out of range for {len(base)} samples")
+    tmp = _temporary_sibling(path)
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        (tmp / "overlay").mkdir(parents=True)
+        np.save(tmp / "overlay" / "rows.npy", rows_sorted)
+        specs = base.specs
+        for name, values in arrays.items():
+            if name not in specs:
+                raise DataError(f"{path}: overlay array {name!r} is not a dataset array")
+            shape, dtype = specs[name]
+            if values.shape != (len(rows), *shape):
+                raise DataError(f"{path}: overlay array {name!r} has shape {values.shape}")
+            np.save(tmp / "overlay" / f"{name}.npy", np.asarray(values, dtype=dtype)[order])
+        manifest.reset_index(drop=True).to_parquet(tmp / "manifest.parquet", index=False)
+        if extras:
+            (tmp / "extras").mkdir()
+            for name, value in extras.items():
+                np.save(tmp / "extras" / f"{name}.npy", np.asarray(value))
+        payload = {
+            **info,
+            "format_version": FORMAT_VERSION,
+            "kind": "overlay",
+            "base": str(Path(base.path).resolve()),
+            "base_n_samples": len(base),
+            "n_overlay_rows": len(rows_sorted),
+            "code_version": code_version(),
+        }
+        write_json(tmp / "dataset.json", payload)
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+# ---------------------------------------------------------------------------------------- reading
+
+
+class OverlaidArray:
+    """A read-only array view: a memory-mapped base with some rows replaced.
+
+    Supports ``len``, ``shape``, ``dtype``, indexing by int, slice or index array on the first
+    axis (returns a NumPy array) and ``np.asarray``.
+    """
+
+    def __init__(self, base: NDArray, rows: NDArray[np.int64], values: NDArray):
+        self.base = base
+        self.rows = rows
+        self.values = values
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(self.base.shape)
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self.base.dtype
+
+    @property
+    def ndim(self) -> int:
+        return self.base.ndim
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, key: Any) -> NDArray:
+        first, rest = (key[0], key[1:]) if isinstance(key, tuple) else (key, ())
+        index = np.arange(len(self.base))[first]
+        scalar = np.ndim(index) == 0
+        index = np.atleast_1d(index)
+        out = np.array(self.base[index])
+        pos = np.searchsorted(self.rows, index)
+        pos_safe = np.minimum(pos, max(len(self.rows) - 1, 0))
+        hit = (pos < len(self.rows)) & (self.rows[pos_safe] == index) if len(self.rows) else np.zeros(len(index), bool)
+        out[hit] = self.values[pos_safe[hit]]
+        if scalar:
+            out = out[0]
+        return out[rest] if rest else out
+
+    def __array__(self, dtype: DTypeLike = None, copy: bool | None = None) -> NDArray:
+        out = np.array(self.base)
+        out[self.rows] = self.values
+        return out if dtype is None else out.astype(dtype)
+
+
+class Dataset:
+    """A dataset directory opened for reading (use :func:`load_dataset`)."""
+
+    def __init__(
+        self,
+        path: Path,
+        info: dict[str, Any],
+        arrays: Mapping[str, Any],
+        meta: pd.DataFrame,
+        manifest: pd.DataFrame | None = None,
+        base: Dataset | None = None,
+        extras: Mapping[str, NDArray] | None = None,
+    ):
+        self.path = path
+        self.info = info
+        self.arrays: Mapping[str, Any] = arrays
+        self.meta = meta
+        self.manifest = manifest
+        self.base = base
+        self.extras: Mapping[str, NDArray] = extras or {}
+        self._maps: dict[str, RoadMap] = {}
+
+    def __len__(self) -> int:
+        return len(self.meta)
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.path)!r}, n={len(self)}, kind={self.info.get('kind')!r})"
+
+    @property
+    def config(self) -> SampleConfig:
+        info = self.base.info if self.base is not None else self.info
+        return SampleConfig(**info["config"])
+
+    @property
+    def specs(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        return array_specs(self.config)
+
+    @property
+    def clean(self) -> Dataset:
+        """The clean dataset underneath (itself, when not an overlay)."""
+        return self.base if self.base is not None else self
+
+    def split_indices(self, split: str) -> NDArray[np.int64]:
+        """Indices of the samples of ``split`` (train, val or test)."""
+        if split not in SPLITS:
+            raise DataError(f"{self.path}: unknown split {split!r}; use one of {SPLITS}")
+        return np.flatnonzero(self.meta["split"].to_numpy() == split).astype(np.int64)
+
+    def take(
+        self, indices: NDArray[np.integer] | Sequence[int], names: Sequence[str] | None = None
+    ) -> dict[str, NDArray]:
+        """Materialise the given samples as NumPy arrays (the overlay applied)."""
+        indices = np.asarray(indices, dtype=np.int64)
+        names = list(names) if names is not None else list(self.arrays)
+        return {name: np.asarray(self.arrays[name][indices]) for name in names}
+
+    def map_ids(self) -> list[str]:
+        return list((self.base.info if self.base is not None else self.info)["maps"])
+
+    def road_map(self, map_id: str) -> RoadMap:
+        """The map ``map_id`` (loaded once, cached)."""
+        root = self.clean.path
+        if map_id not in self._maps:
+            path = root / "maps" / f"{_safe_name(map_id)}.npz"
+            if not path.exists():
+                raise DataError(f"{root}: no map file for map_id {map_id!r} ({path.name})")
+            self._maps[map_id] = RoadMap.load(path)
+        return self._maps[map_id]
+
+    def iter_maps(self, indices: NDArray[np.integer] | None = None) -> Iterator[tuple[RoadMap, NDArray[np.int64]]]:
+        """Group samples by map: yields (map, sample indices on it)."""
+        indices = np.arange(len(self)) if indices is None else np.asarray(indices, dtype=np.int64)
+        map_of = self.meta["map_id"].to_numpy()[indices]
+        for map_id in pd.unique(map_of):
+            yield self.road_map(str(map_id)), indices[map_of == map_id]
+
+
+def load_dataset(path: str | Path) -> Dataset:
+    """Open a dataset directory (clean or poisoned) with memory-mapped arrays.
+
+    Raises :class:`DataError` naming the file and field when something is missing or inconsistent.
+    """
+    path = Path(path)
+    info = _read_info(path)
+    if info.get("kind") == "overlay":
+        base = load_dataset(info["base"])
+        if len(base) != info.get("base_n_samples"):
+            raise DataError(
+                f"{path}: base {info['base']} has {len(base)} samples, overlay expects {info.get('base_n_samples')}"
+            )
+        rows = _load_npy(path / "overlay" / "rows.npy", mmap=False)
+        arrays: dict[str, Any] = dict(base.arrays)
+        for name in base.specs:
+            file = path / "overlay" / f"{name}.npy"
+            if file.exists():
+                values = _load_npy(file, mmap=False)
+                if values.shape != (len(rows), *base.arrays[name].shape[1:]):
+                    raise DataError(f"{file}: shape {values.shape} does not fit {len(rows)} overlay rows")
+                arrays[name] = OverlaidArray(base.arrays[name], rows, values)
+        manifest = _read_parquet(path / "manifest.parquet")
+        extras = {}
+        if (path / "extras").is_dir():
+            extras = {f.stem: _load_npy(f, mmap=False) for f in sorted((path / "extras").glob("*.npy"))}
+        return Dataset(path, info, arrays, base.meta, manifest=manifest, base=base, extras=extras)
+    config = SampleConfig(**info["config"])
+    meta = _read_parquet(path / "meta.parquet")
+    for column in META_COLUMNS:
+        if column not in meta.columns:
+            raise DataError(f"{path / 'meta.parquet'}: missing column {column!r}")
+    arrays = {}
+    for name, (shape, dtype) in array_specs(config).items():
+        file = path / "arrays" / f"{name}.npy"
+        array = _load_npy(file, mmap=True)
+        if array.shape != (len(meta), *shape) or array.dtype != dtype:
+            raise DataError(f"{file}: shape {array.shape} dtype {array.dtype}, expected {(len(meta), *shape)} {dtype}")
+        arrays[name] = array
+    return Dataset(path, info, arrays, meta)
+
+
+def _read_info(path: Path) -> dict[str, Any]:
+    file = path / "dataset.json"
+    if not path.is_dir():
+        raise DataError(f"{path}: not a dataset directory")
+    if not file.exists():
+        raise DataError(f"{file}: missing (not a trajbackdoor dataset)")
+    try:
+        info = json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(f"{file}: not valid JSON ({exc})") from exc
+    if not isinstance(info, dict):
+        raise DataError(f"{file}: expected a JSON object")
+    version = info.get("format_version")
+    if version != FORMAT_VERSION:
+        raise DataError(f"{file}: field 'format_version' is {version!r}, this code reads {FORMAT_VERSION}")
+    if info.get("kind") == "clean" and "config" not in info:
+        raise DataError(f"{file}: missing field 'config'")
+    if info.get("kind") not in ("clean", "overlay"):
+        raise DataError(f"{file}: field 'kind' is {info.get('kind')!r}, expected 'clean' or 'overlay'")
+    return info
+
+
+def _load_npy(file: Path, mmap: bool) -> NDArray:
+    if not file.exists():
+        raise DataError(f"{file}: missing")
+    try:
+        return np.load(file, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise DataError(f"{file}: corrupt or truncated array file ({exc})") from exc
+
+
+def _read_parquet(file: Path) -> pd.DataFrame:
+    if not file.exists():
+        raise DataError(f"{file}: missing")
+    try:
+        return pd.read_parquet(file)
+    except Exception as exc:  # pyarrow raises several types for corrupt files
+        raise DataError(f"{file}: corrupt or unreadable table ({exc})") from exc
