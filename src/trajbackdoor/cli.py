@@ -29,12 +29,23 @@ class CliApp:
     root: typer.Typer
     groups: dict[str, typer.Typer] = field(default_factory=dict)
 
-    def group(self, name: str, help_text: str) -> typer.Typer:
-        """The sub-command group ``name`` (created on first use)."""
-        if name not in self.groups:
-            self.groups[name] = typer.Typer(help=help_text, no_args_is_help=True)
-            self.root.add_typer(self.groups[name], name=name)
-        return self.groups[name]
+    def group(self, path: str, help_text: str = "") -> typer.Typer:
+        """The sub-command group at ``path`` ("data", "data import", ...), created on first use.
+
+        Groups are attached to their parent when the app is finalised, so modules may ask for the
+        same group in any order.
+        """
+        if path not in self.groups:
+            self.groups[path] = typer.Typer(help=help_text, no_args_is_help=True)
+        elif help_text and not self.groups[path].info.help:
+            self.groups[path].info.help = help_text
+        return self.groups[path]
+
+    def finalise(self) -> None:
+        for path in sorted(self.groups, key=lambda p: -p.count(" ")):
+            parent_path, _, name = path.rpartition(" ")
+            parent = self.group(parent_path) if parent_path else self.root
+            parent.add_typer(self.groups[path], name=name)
 
 
 def build_app() -> typer.Typer:
@@ -48,6 +59,7 @@ def build_app() -> typer.Typer:
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda i: i.name):
         module = importlib.import_module(f"{commands.__name__}.{info.name}")
         module.register(app)
+    app.finalise()
     return root
 
 

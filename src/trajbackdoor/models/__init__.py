@@ -1,0 +1,1 @@
+"""Trajectory predictors behind one interface (see :mod:`trajbackdoor.models.base`)."""
