@@ -58,7 +58,11 @@ class Prediction:
 
 
 ModelFactory = Callable[..., Any]
-#: name -> factory(config dict) -> torch.nn.Module with forward(batch) -> Prediction and embed(batch)
+#: name -> factory(**config) -> torch.nn.Module with
+#:   forward(batch: Batch) -> Prediction
+#:   embed(batch: Batch) -> Tensor [B, D]  (the target's context vector)
+#:   loss(prediction: Prediction, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]  (trainable models)
+#:   attribute ``trainable: bool``
 MODELS: dict[str, ModelFactory] = {}
 
 
