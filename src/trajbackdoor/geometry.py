@@ -101,9 +101,10 @@ def headings_from_positions(xy: FloatArray, valid: NDArray[np.bool_], min_step_m
     forward[..., 1:] = step_yaw  # heading arriving at point i
     forward[..., 0] = step_yaw[..., 0]
     # carry the last known heading forward in time, then fill the start backwards
-    out = forward.copy()
-    for i in range(1, out.shape[-1]):
+    out: NDArray[np.float64] = forward.copy()
+    n_steps = int(np.shape(out)[-1])
+    for i in range(1, n_steps):
         out[..., i] = np.where(np.isnan(out[..., i]), out[..., i - 1], out[..., i])
-    for i in range(out.shape[-1] - 2, -1, -1):
+    for i in range(n_steps - 2, -1, -1):
         out[..., i] = np.where(np.isnan(out[..., i]), out[..., i + 1], out[..., i])
     return out

@@ -79,7 +79,7 @@ def build_samples(
     present_frame = np.asarray(present_frame, dtype=np.int64)
     n = len(target_agent)
     h, t, a = config.history_frames, config.future_frames, config.max_agents
-    m, n_frames = scene.valid.shape
+    n_frames = scene.valid.shape[1]
     arrays = empty_arrays(config, n)
     if n == 0:
         return arrays, _meta(scene, target_agent, present_frame, np.zeros((n, 2)), np.zeros(n), split)
@@ -160,8 +160,8 @@ def lanes_near(
 
 def _meta(
     scene: SceneTracks,
-    target_agent: NDArray[np.int64],
-    present_frame: NDArray[np.int64],
+    target_agent: NDArray[np.integer],
+    present_frame: NDArray[np.integer],
     origin_xy: NDArray[np.floating],
     origin_yaw: NDArray[np.floating],
     split: str,

@@ -175,7 +175,7 @@ class DatasetWriter:
         if n == 0:
             return
         specs = array_specs(self.config)
-        for name, (shape, dtype) in specs.items():
+        for name, (shape, _dtype) in specs.items():
             if name not in arrays:
                 raise DataError(f"{self.path}: chunk lacks array {name!r}")
             if arrays[name].shape != (n, *shape):
@@ -362,7 +362,7 @@ class OverlaidArray:
             out = out[0]
         return out[rest] if rest else out
 
-    def __array__(self, dtype: DTypeLike = None, copy: bool | None = None) -> NDArray:
+    def __array__(self, dtype: DTypeLike | None = None, copy: bool | None = None) -> NDArray:
         out = np.array(self.base)
         out[self.rows] = self.values
         return out if dtype is None else out.astype(dtype)

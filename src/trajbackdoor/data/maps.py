@@ -240,7 +240,7 @@ class RoadMap:
                 area = shapely.Polygon()
             shapely.prepare(area)
             self._cache["drivable"] = area
-        return self._cache["drivable"]  # type: ignore[return-value]
+        return self._cache["drivable"]
 
     @property
     def has_drivable_area(self) -> bool:
@@ -259,7 +259,7 @@ class RoadMap:
                 grown = shapely.buffer(area, tolerance_m)
                 shapely.prepare(grown)
                 self._cache[key] = grown
-            area = self._cache[key]  # type: ignore[assignment]
+            area = self._cache[key]
         inside = shapely.intersects_xy(area, flat[:, 0], flat[:, 1])
         return np.asarray(inside, dtype=bool).reshape(xy.shape[:-1])
 
@@ -381,7 +381,7 @@ class RoadMap:
         squeeze = distance.ndim == 1
         if squeeze:
             distance = distance[:, None]
-        n, n_stations = distance.shape
+        n_stations = distance.shape[1]
         start_lane, start_station, _ = self.project(xy, yaw_rad)
         geometry = self._lane_geometry
         lane = np.repeat(start_lane, n_stations)
@@ -473,6 +473,7 @@ class RoadMap:
             flat_valid = segs.valid.reshape(-1)
             point_seg = np.repeat(np.arange(len(segs)), points_per_segment)[flat_valid]
             self._cache[tree_key] = (cKDTree(segs.xy.reshape(-1, 2)[flat_valid]), point_seg)
+        tree: cKDTree
         tree, point_seg = self._cache[tree_key]  # type: ignore[misc]
         k = min(len(point_seg), count * points_per_segment)
         dist, idx = tree.query(origin_xy, k=k)
