@@ -1,0 +1,1 @@
+"""Reports: scene plots (:mod:`.scenes`), dataset summaries (:mod:`.summary`), later metric figures."""
