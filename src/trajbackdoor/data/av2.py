@@ -1,0 +1,276 @@
+"""Argoverse 2 motion forecasting, read through av2's scenario and map loaders, into samples.
+
+An AV2 split is a folder of scenario folders, each ``scenario_<id>.parquet`` (tracks at 10 Hz over
+11 s: 5 s observed, timesteps 0-49, then 6 s future, 50-109) and ``log_map_archive_<id>.json`` (the
+local vector map). Per scenario, one sample:
+
+- the target is the focal track (``focal_track_id``), the present is the last observed timestep
+  (49, t = 4.9 s);
+- 10 Hz is subsampled to the dataset step aligned on the present (every 5th timestep for 2 Hz:
+  history 29, 34, 39, 44, 49 = the last 2 s of the observed 5 s; future 54, ..., 109);
+- agents are the dynamic movers (vehicle, bus, pedestrian, cyclist, motorcyclist); static,
+  background, construction, riderless-bicycle and unknown tracks are not road users and are left
+  out so they do not take neighbour slots. AV2 has no box sizes: typical sizes per type are stored;
+- lanes are the vehicle and bus lane segments' centrelines (``get_lane_segment_centerline``, in
+  driving order) with their successors; successors outside the local map archive (common: the
+  archive is a crop) are dropped and counted; bike lanes are left out;
+- the drivable area is the map's ``vector_drivable_areas``.
+
+Each scenario's map is its own ``map_id`` (``av2-<scenario id>``), stored once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import shapely
+from numpy.typing import NDArray
+
+from trajbackdoor.data.builder import SceneTracks, build_samples
+from trajbackdoor.data.dataset import AGENT_TYPES, SPLITS, DatasetWriter, SampleConfig, array_specs, check_output_free
+from trajbackdoor.data.maps import RoadMap
+from trajbackdoor.errors import DataError
+
+SOURCE_HZ = 10.0
+#: Timesteps 0-49 are observed; the present is the last of them.
+OBSERVED_TIMESTEPS = 50
+#: AV2 object types -> agent types; types not listed are not road users.
+AV2_AGENT_TYPES = {
+    "vehicle": "vehicle",
+    "bus": "vehicle",
+    "pedestrian": "pedestrian",
+    "cyclist": "cyclist",
+    "motorcyclist": "cyclist",
+}
+#: Typical (length, width) in metres per AV2 object type (AV2 ships no box sizes); the vehicle
+#: width is the paper's typical vehicle width.
+AV2_SIZES_M = {
+    "vehicle": (4.6, 1.77),
+    "bus": (12.0, 2.55),
+    "pedestrian": (0.6, 0.6),
+    "cyclist": (1.8, 0.7),
+    "motorcyclist": (2.1, 0.8),
+}
+#: Lane types kept: lanes vehicles drive on.
+AV2_LANE_TYPES = ("VEHICLE", "BUS")
+DEFAULT_CHUNK_SCENARIOS = 256
+
+
+@dataclass
+class ImportReport:
+    """What an import did: counts, for the command to print."""
+
+    path: Path
+    n_scenarios: int = 0
+    n_samples: int = 0
+    dropped_successors: int = 0
+    incomplete_future: int = 0
+    skipped: dict[str, int] = field(default_factory=dict)
+
+
+def scenario_dirs(src: str | Path) -> list[Path]:
+    """The scenario folders of a split folder (or ``src`` itself when it is one), sorted by name."""
+    src = Path(src)
+    if not src.is_dir():
+        raise DataError(f"{src}: not a folder of Argoverse 2 scenario folders")
+    if any(src.glob("scenario_*.parquet")):
+        return [src]
+    dirs = sorted(d for d in src.iterdir() if d.is_dir() and not d.name.startswith("."))
+    if not dirs:
+        raise DataError(f"{src}: no scenario folders (expected <id>/scenario_<id>.parquet)")
+    for directory in dirs:
+        if not (directory / f"scenario_{directory.name}.parquet").is_file() and not any(
+            directory.glob("scenario_*.parquet")
+        ):
+            raise DataError(f"{directory}: no scenario_<id>.parquet in this scenario folder")
+    return dirs
+
+
+def _single(directory: Path, pattern: str, what: str) -> Path:
+    found = sorted(directory.glob(pattern))
+    if len(found) != 1:
+        raise DataError(f"{directory}: expected one {what} ({pattern}), found {len(found)}")
+    return found[0]
+
+
+def load_scenario(directory: Path) -> tuple[Any, Any]:
+    """(ArgoverseScenario, ArgoverseStaticMap) of a scenario folder, failures naming the file."""
+    from av2.datasets.motion_forecasting.scenario_serialization import load_argoverse_scenario_parquet
+    from av2.map.map_api import ArgoverseStaticMap
+
+    parquet = _single(directory, "scenario_*.parquet", "scenario file")
+    map_json = _single(directory, "log_map_archive_*.json", "map archive")
+    try:
+        scenario = load_argoverse_scenario_parquet(parquet)
+    except KeyError as exc:
+        raise DataError(f"{parquet}: missing column {exc}") from exc
+    except ValueError as exc:  # unknown object type / category, or an unreadable file
+        raise DataError(f"{parquet}: not a readable AV2 scenario ({exc})") from exc
+    except OSError as exc:
+        raise DataError(f"{parquet}: cannot read ({exc})") from exc
+    try:
+        static_map = ArgoverseStaticMap.from_json(map_json)
+    except KeyError as exc:
+        raise DataError(f"{map_json}: missing field {exc}") from exc
+    except (ValueError, OSError) as exc:
+        raise DataError(f"{map_json}: not a readable AV2 map archive ({exc})") from exc
+    return scenario, static_map
+
+
+def road_map_from_av2(static_map: Any, map_id: str) -> tuple[RoadMap, int]:
+    """The RoadMap of an AV2 local map: (map, successors outside the kept lanes dropped)."""
+    segments = [s for s in static_map.vector_lane_segments.values() if s.lane_type.name in AV2_LANE_TYPES]
+    segments.sort(key=lambda s: s.id)
+    index = {s.id: i for i, s in enumerate(segments)}
+    centerlines = [static_map.get_lane_segment_centerline(s.id)[:, :2] for s in segments]
+    successors = [[index[x] for x in s.successors if x in index] for s in segments]
+    dropped = sum(len(s.successors) for s in segments) - sum(len(x) for x in successors)
+    polygons = []
+    for area in static_map.vector_drivable_areas.values():
+        polygon = shapely.Polygon(area.xyz[:, :2])
+        polygons.append(polygon if polygon.is_valid else shapely.make_valid(polygon))
+    road_map = RoadMap.from_lanes(
+        map_id, centerlines, [str(s.id) for s in segments], successors, polygons, resample_spacing_m=1.0
+    )
+    return road_map, dropped
+
+
+def scenario_tracks(scenario: Any, map_id: str, config: SampleConfig) -> tuple[SceneTracks, int, int]:
+    """The road users on the dataset clock aligned on the present: (tracks, focal agent, present frame).
+
+    The focal agent is -1 when the scenario has no focal track.
+    """
+    step = round(SOURCE_HZ * config.dt_s)
+    if abs(step / SOURCE_HZ - config.dt_s) > 1e-9:
+        raise DataError(f"dt_s {config.dt_s} is not a multiple of the AV2 step 0.1 s")
+    present_step = OBSERVED_TIMESTEPS - 1
+    n_steps = len(scenario.timestamps_ns)
+    first = present_step % step
+    steps = np.arange(first, n_steps, step)
+    present_frame = (present_step - first) // step
+    kept = [
+        t for t in scenario.tracks if t.object_type.value in AV2_AGENT_TYPES or t.track_id == scenario.focal_track_id
+    ]
+    m, f = len(kept), len(steps)
+    xy = np.full((m, f, 2), np.nan)
+    yaw = np.zeros((m, f))
+    valid = np.zeros((m, f), dtype=bool)
+    types = np.zeros(m, dtype=np.int8)
+    sizes = np.zeros((m, 2), dtype=np.float32)
+    for a, track in enumerate(kept):
+        timestep = np.array([s.timestep for s in track.object_states], dtype=np.int64)
+        on_clock = (timestep % step == first) & (timestep < n_steps)
+        frame = (timestep[on_clock] - first) // step
+        xy[a, frame] = np.array([s.position for s in track.object_states], dtype=np.float64).reshape(-1, 2)[on_clock]
+        yaw[a, frame] = np.array([s.heading for s in track.object_states], dtype=np.float64)[on_clock]
+        valid[a, frame] = True
+        kind = track.object_type.value if track.object_type.value in AV2_AGENT_TYPES else "vehicle"
+        types[a] = AGENT_TYPES[AV2_AGENT_TYPES[kind]]
+        sizes[a] = AV2_SIZES_M[kind]
+    focal = next((a for a, t in enumerate(kept) if t.track_id == scenario.focal_track_id), -1)
+    times_ns = np.asarray(scenario.timestamps_ns, dtype=np.float64)
+    tracks = SceneTracks(
+        scene_id=str(scenario.scenario_id),
+        map_id=map_id,
+        agent_ids=np.asarray([str(t.track_id) for t in kept], dtype=np.str_),
+        xy=xy,
+        yaw_rad=yaw,
+        valid=valid,
+        agent_type=types,
+        size_m=sizes,
+        frame_time_s=(times_ns[steps] - times_ns[0]) * 1e-9,
+    )
+    tracks.check()
+    return tracks, focal, present_frame
+
+
+def scenario_sample(
+    directory: Path, config: SampleConfig, split: str
+) -> tuple[RoadMap, int, tuple[dict[str, NDArray], pd.DataFrame] | None, str]:
+    """One scenario folder -> (map, dropped successors, (arrays, meta) or None, skip reason)."""
+    scenario, static_map = load_scenario(directory)
+    map_id = f"av2-{scenario.scenario_id}"
+    road_map, dropped = road_map_from_av2(static_map, map_id)
+    tracks, focal, present = scenario_tracks(scenario, map_id, config)
+    if focal < 0:
+        return road_map, dropped, None, "no focal track"
+    if not tracks.valid[focal, present]:
+        return road_map, dropped, None, "focal track not observed at the present"
+    arrays, meta = build_samples(tracks, road_map, np.array([focal]), np.array([present]), config, split)
+    meta["scenario_id"] = str(scenario.scenario_id)
+    meta["city"] = str(scenario.city_name)
+    return road_map, dropped, (arrays, meta), ""
+
+
+def infer_split(src: Path) -> str:
+    """The dataset split of an AV2 split folder from its name (train, val, test)."""
+    name = Path(src).resolve().name
+    if name in SPLITS:
+        return name
+    raise DataError(f"{src}: cannot tell the split from the folder name {name!r}; pass --split (one of {SPLITS})")
+
+
+def import_av2(
+    src: str | Path,
+    out: str | Path,
+    split: str | None = None,
+    config: SampleConfig | None = None,
+    strict: bool = False,
+    limit: int | None = None,
+    chunk_scenarios: int = DEFAULT_CHUNK_SCENARIOS,
+    progress: Callable[[int], None] | None = None,
+) -> ImportReport:
+    """Import an AV2 motion-forecasting split folder into a new dataset directory ``out``.
+
+    Scenarios whose focal track cannot be a target are counted by reason, or raise with ``strict``.
+    Samples stream to disk in chunks of ``chunk_scenarios``.
+    """
+    config = config or SampleConfig()
+    out = check_output_free(out)
+    split = split or infer_split(Path(src))
+    if split not in SPLITS:
+        raise DataError(f"unknown split {split!r}; use one of {SPLITS}")
+    dirs = scenario_dirs(src)
+    if limit is not None:
+        dirs = dirs[:limit]
+    report = ImportReport(path=out, n_scenarios=len(dirs))
+    source = {"kind": "av2", "path": str(Path(src).resolve()), "scenarios": len(dirs), "present_timestep": 49}
+    h = config.history_frames
+    with DatasetWriter(out, config, source) as writer:
+        chunk: list[tuple[dict[str, NDArray], pd.DataFrame]] = []
+
+        def flush() -> None:
+            if chunk:
+                arrays = {name: np.concatenate([c[0][name] for c in chunk]) for name in array_specs(config)}
+                writer.add(arrays, pd.concat([c[1] for c in chunk], ignore_index=True))
+                chunk.clear()
+
+        for done, directory in enumerate(dirs, start=1):
+            road_map, dropped, built, reason = scenario_sample(directory, config, split)
+            report.dropped_successors += dropped
+            if built is None:
+                if strict:
+                    raise DataError(f"{directory}: {reason}")
+                writer.count_skip(reason)
+            else:
+                writer.add_map(road_map)
+                arrays, _ = built
+                report.incomplete_future += int(not arrays["fut_valid"][0, 0].all())
+                report.n_samples += 1
+                chunk.append(built)
+                if len(chunk) >= chunk_scenarios:
+                    flush()
+            if progress is not None:
+                progress(done)
+        flush()
+        writer.source["dropped_successors"] = report.dropped_successors
+        writer.source["incomplete_target_future"] = report.incomplete_future
+        writer.source["history_frames"] = h
+        writer.close()
+        report.skipped = dict(writer.skipped)
+    return report
