@@ -10,17 +10,19 @@ Import, per scenario file:
 - the targets are the scenario's ``tracks_to_predict`` (of the requested agent types);
 - 10 Hz is subsampled to the dataset step (2 Hz: every 5th index) aligned on the present index, so
   the present is a frame exactly (history 0, 5, ..., 20 and future 25, ..., 80 for nuScenes);
-- the road map of a scene is the union of the ``LANE_*`` features of all its scenario files (each
-  file holds a crop around its target), with ``exit_lanes`` / ``entry_lanes`` as lane links; the
-  drivable area is the union of the lane polygons, a buffered centreline where a lane (e.g. a
-  nuScenes lane connector) has no polygon, and -- where the file has it -- the drivable-area
-  outline that ScenarioNet's nuScenes converter writes as closed ``boundary_<n>`` road lines
-  (exterior and hole rings, filled even-odd). Lanes alone miss kerbside parking, driveways and
-  the parts of junctions between connectors: on the 43 nuScenes samples only 83 % of the target
-  positions lie on the lane area, 100 % with the outline.
+- the road map of a scenario is its ``LANE_*`` features with ``exit_lanes`` / ``entry_lanes`` as
+  lane links; the drivable area is the union of the lane polygons, a buffered centreline where a
+  lane (e.g. a nuScenes lane connector) has no polygon, and -- where the file has it -- the
+  drivable-area outline that ScenarioNet's nuScenes converter writes as closed ``boundary_<n>``
+  road lines (exterior and hole rings, filled even-odd). Lanes alone miss kerbside parking,
+  driveways and the parts of junctions between connectors: on the 43 nuScenes samples only 83 %
+  of the target positions lie on the lane area, 100 % with the outline.
 
-Files of one scene (nuScenes: ``scene-0103_<instance>_<sample>``) share a ``scene_id`` and a map,
-so a split by scene keeps overlapping windows together. ``sample_id`` is the scenario id plus the
+Every file has a coordinate frame of its own (the nuScenes converter shifts each scenario to its
+own origin: two files of one scene differ by a translation), so every file gets its own map
+(``map_id`` = dataset/map/scenario id), and ``origin_x``/``origin_y`` are in that map's frame.
+Files of one scene (nuScenes: ``scene-0103_<instance>_<sample>``) share a ``scene_id``, so a split
+by scene keeps overlapping windows together. ``sample_id`` is the scenario id plus the
 target id, which is unique where ``scene_id/target/t0`` is not (every nuScenes scenario has its
 present at 2.0 s).
 """
@@ -334,16 +336,16 @@ def parse_outline_rings(map_features: Mapping[str, Any]) -> list[NDArray[np.floa
 # ------------------------------------------------------------------------------ maps
 
 
-#: The drivable-area outline is clipped to the scene's tracks plus this margin (rings can span a
+#: The drivable-area outline is clipped to the scenario's tracks and lanes plus this margin (rings can span a
 #: whole city map; clipping first keeps the even-odd fill fast).
 OUTLINE_MARGIN_M = 100.0
 
 
 def outline_area(ring_sets: Iterable[Sequence[NDArray[np.float64]]], window: shapely.Geometry) -> shapely.Geometry:
-    """Union over files of each file's outline rings filled even-odd (shell minus holes), within ``window``.
+    """Union over ring sets of each set filled even-odd (shell minus holes), within ``window``.
 
-    Each file's rings are filled on their own (a hole ring must meet its shell); identical ring sets
-    of several files are filled once.
+    Each set (one file's rings) is filled on its own, as a hole ring must meet its shell; identical
+    sets are filled once.
     """
     areas: dict[bytes, shapely.Geometry] = {}
     for rings in ring_sets:
@@ -411,7 +413,7 @@ class ImportReport:
     path: Path
     n_files: int = 0
     n_samples: int = 0
-    n_scenes: int = 0
+    n_scenes: int = 0  # distinct scene ids
     skipped: dict[str, int] = field(default_factory=dict)
     dropped_lanes: int = 0
 
@@ -427,18 +429,6 @@ def scenario_files(src: str | Path) -> list[Path]:
     if not files:
         raise DataError(f"{src}: no ScenarioNet scenario files (*.pkl) found")
     return files
-
-
-def _group_by_scene(scenarios: Iterable[Scenario]) -> Iterator[list[Scenario]]:
-    """Consecutive scenarios of the same scene (sorted ScenarioNet file names keep a scene together)."""
-    group: list[Scenario] = []
-    for scenario in scenarios:
-        if group and scenario.scene_id != group[0].scene_id:
-            yield group
-            group = []
-        group.append(scenario)
-    if group:
-        yield group
 
 
 def import_scenarionet(
@@ -481,39 +471,30 @@ def import_scenarionet(
             if progress is not None:
                 progress(done)
 
+    scenes: set[str] = set()
     with DatasetWriter(out, config, source) as writer:
-        maps_seen: dict[str, int] = {}
-        for group in _group_by_scene(scenarios()):
-            first = group[0]
-            map_id = f"{first.dataset_name}/{first.map_name}/{first.scene_id}"
-            if map_id in maps_seen:  # the scene came back after other scenes: a map of its own
-                maps_seen[map_id] += 1
-                map_id = f"{map_id}#{maps_seen[map_id]}"
-            else:
-                maps_seen[map_id] = 0
-            lanes: dict[str, LaneFeature] = {}
-            for scenario in group:
-                lanes.update(scenario.lanes)
-            road_map, dropped = build_road_map(map_id, lanes, _group_outline(group))
+        for scenario in scenarios():
+            map_id = f"{scenario.dataset_name}/{scenario.map_name}/{scenario.scenario_id}"
+            road_map, dropped = build_road_map(map_id, scenario.lanes, _scenario_outline(scenario))
             report.dropped_lanes += dropped
             writer.add_map(road_map)
-            report.n_scenes += 1
-            for scenario in group:
-                arrays, meta = _scenario_samples(scenario, road_map, config, split, wanted_types, writer, strict)
-                writer.add(arrays, meta)
-                report.n_samples += len(meta)
+            arrays, meta = _scenario_samples(scenario, road_map, config, split, wanted_types, writer, strict)
+            writer.add(arrays, meta)
+            report.n_samples += len(meta)
+            scenes.add(scenario.scene_id)
+            report.n_scenes = len(scenes)
         writer.source["dropped_lanes"] = report.dropped_lanes
         writer.close()
         report.skipped = dict(writer.skipped)
     return report
 
 
-def _group_outline(group: Sequence[Scenario]) -> shapely.Geometry:
-    seen = np.concatenate([s.tracks.xy[s.tracks.valid] for s in group])
-    lanes = [lane.polyline_xy for s in group for lane in s.lanes.values()]
-    points = np.concatenate([seen, *lanes]) if lanes else seen
+def _scenario_outline(scenario: Scenario) -> shapely.Geometry:
+    """The scenario's drivable-area outline, clipped to its tracks and lanes plus a margin."""
+    seen = scenario.tracks.xy[scenario.tracks.valid]
+    points = np.concatenate([seen, *(lane.polyline_xy for lane in scenario.lanes.values())])
     low, high = points.min(axis=0) - OUTLINE_MARGIN_M, points.max(axis=0) + OUTLINE_MARGIN_M
-    return outline_area((s.outline_rings for s in group), shapely.box(low[0], low[1], high[0], high[1]))
+    return outline_area([scenario.outline_rings], shapely.box(low[0], low[1], high[0], high[1]))
 
 
 def _scenario_samples(
