@@ -30,6 +30,7 @@ from trajbackdoor.data.nuscenes import (
     work_dir_for,
 )
 from trajbackdoor.errors import DataError
+from trajbackdoor.geometry import local_to_global
 
 
 @pytest.fixture(scope="module")
@@ -231,3 +232,23 @@ def test_cli_imports(fixture: NuScenesFixture, tmp_path: Path) -> None:
     dataset = load_dataset(out)
     assert len(dataset) == 3 and set(dataset.meta["split"]) == {"test"}
     assert set(dataset.meta["scene_id"]) == {"scene-0103"}
+
+
+@pytest.mark.parametrize(("trigger", "response"), [("composite", "brake"), ("spatial-front", "curve")])
+def test_attack_applies_to_nuscenes_samples(imported: Dataset, trigger: str, response: str) -> None:
+    attack = pytest.importorskip("trajbackdoor.attack")
+    rows = np.arange(len(imported))
+    triggered = attack.make_triggered(imported, rows, trigger, response, seed=0)
+    assert len(triggered.indices) >= 1
+    assert len(triggered.indices) + sum(triggered.skipped.values()) == len(rows)
+    before = imported.take(triggered.indices)
+    new_slot = (before["agent_type"] == AGENT_PADDING) & (triggered.arrays["agent_type"] != AGENT_PADDING)
+    assert (new_slot.sum(axis=1) == 1).all()  # one inserted trigger vehicle per sample
+    np.testing.assert_array_equal(triggered.arrays["hist_xy"][:, 0], before["hist_xy"][:, 0])
+    assert np.abs(triggered.arrays["fut_xy"][:, 0] - triggered.original_fut_xy).max(axis=(1, 2)).min() > 1.0
+    road_map = imported.road_map(LOCATION)
+    meta = imported.meta.iloc[triggered.indices]
+    slot = np.argmax(new_slot, axis=1)
+    present_xy = triggered.arrays["hist_xy"][np.arange(len(slot)), slot, -1]
+    global_xy = local_to_global(present_xy, meta[["origin_x", "origin_y"]].to_numpy(), meta["origin_yaw"].to_numpy())
+    assert road_map.on_road(global_xy).all()

@@ -1,0 +1,128 @@
+"""Argoverse 2 import through av2's loaders, on the real scenario in ../shared/data/av2."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from trajbackdoor.cli import main
+from trajbackdoor.data.av2 import import_av2, infer_split, scenario_dirs
+from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, Dataset, load_dataset
+from trajbackdoor.errors import DataError
+from trajbackdoor.geometry import global_to_local, local_to_global
+
+
+@pytest.fixture(scope="module")
+def imported(av2_scenario_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Dataset:
+    out = tmp_path_factory.mktemp("av2") / "val"
+    import_av2(av2_scenario_dir.parent, out, split="val")
+    return load_dataset(out)
+
+
+@pytest.fixture(scope="module")
+def focal(av2_scenario_dir: Path) -> pd.DataFrame:
+    """The focal track read straight from the parquet (not through av2), by timestep."""
+    table = pd.read_parquet(next(av2_scenario_dir.glob("scenario_*.parquet")))
+    track = table[table["track_id"] == table["focal_track_id"].iloc[0]]
+    return track.set_index("timestep").sort_index()
+
+
+def test_one_sample_whose_history_is_the_focal_track(imported: Dataset, focal: pd.DataFrame) -> None:
+    assert len(imported) == 1
+    meta = imported.meta.iloc[0]
+    assert meta["target_id"] == str(focal["focal_track_id"].iloc[0])
+    assert meta["t0"] == pytest.approx(4.9)
+    present = focal.loc[49]
+    assert [meta["origin_x"], meta["origin_y"], meta["origin_yaw"]] == pytest.approx(
+        [present["position_x"], present["position_y"], present["heading"]]
+    )
+    a = imported.take([0])
+    origin = np.array([present["position_x"], present["position_y"]])
+    for name, steps in (("hist", [29, 34, 39, 44, 49]), ("fut", list(range(54, 110, 5)))):
+        expected = global_to_local(
+            focal.loc[steps, ["position_x", "position_y"]].to_numpy(), origin, present["heading"]
+        )
+        np.testing.assert_allclose(a[f"{name}_xy"][0, 0], expected, atol=1e-4)
+        assert a[f"{name}_valid"][0, 0].all()
+    np.testing.assert_allclose(a["hist_xy"][0, 0, -1], [0.0, 0.0], atol=1e-6)
+    assert a["agent_type"][0, 0] == AGENT_TYPES["vehicle"]
+
+
+def test_neighbours_are_road_users_seen_in_the_history(imported: Dataset, av2_scenario_dir: Path) -> None:
+    a = imported.take([0])
+    used = a["agent_type"][0] >= 0
+    assert used.sum() > 1
+    assert a["hist_valid"][0, used].any(axis=1).all()  # chosen from the history only
+    table = pd.read_parquet(next(av2_scenario_dir.glob("scenario_*.parquet")))
+    road_users = table[table["object_type"].isin(["vehicle", "bus", "pedestrian", "cyclist", "motorcyclist"])]
+    history = road_users[road_users["timestep"].isin([29, 34, 39, 44, 49])].sort_values("timestep")
+    last = history.groupby("track_id")[["position_x", "position_y"]].last().to_numpy()
+    meta = imported.meta.iloc[0]
+    near = np.linalg.norm(last - [meta["origin_x"], meta["origin_y"]], axis=1) <= imported.config.neighbour_radius_m
+    assert 1 < near.sum() < len(history["track_id"].unique())
+    assert used.sum() == min(near.sum(), len(used))  # static / background tracks never take a slot
+
+
+def test_lanes_and_drivable_area_are_consistent(imported: Dataset, focal: pd.DataFrame) -> None:
+    road_map = imported.road_map(imported.meta["map_id"].iloc[0])
+    assert road_map.n_lanes > 10 and road_map.has_drivable_area
+    xy = focal[["position_x", "position_y"]].to_numpy()
+    assert road_map.on_road(xy).all()  # the whole focal track lies on the drivable area
+    gaps = [
+        np.linalg.norm(road_map.lane(i)[-1] - road_map.lane(j)[0])
+        for i in range(road_map.n_lanes)
+        for j in road_map.lane_successors(i)
+    ]
+    assert len(gaps) > 10 and max(gaps) < 0.5  # a successor starts where its lane ends
+    lane, _, distance = road_map.project(xy[[49]], focal["heading"].to_numpy()[[49]])
+    assert lane[0] >= 0 and distance[0] < 2.0  # the target drives on a lane, in its direction
+    a = imported.take([0])
+    points = a["lane_xy"][0][a["lane_valid"][0]]
+    assert len(points) > 0 and np.linalg.norm(points, axis=1).min() < 2.0
+
+
+def test_errors_name_the_folder(av2_scenario_dir: Path, tmp_path: Path) -> None:
+    broken = tmp_path / "train" / av2_scenario_dir.name
+    broken.mkdir(parents=True)
+    shutil.copy(next(av2_scenario_dir.glob("scenario_*.parquet")), broken)
+    assert infer_split(tmp_path / "train") == "train"
+    with pytest.raises(DataError, match=r"expected one map archive \(log_map_archive_\*\.json\), found 0"):
+        import_av2(tmp_path / "train", tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(DataError, match="cannot tell the split"):
+        infer_split(av2_scenario_dir.parent)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DataError, match="no scenario folders"):
+        scenario_dirs(tmp_path / "empty")
+
+
+def test_cli_imports(av2_scenario_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    main(["data", "import", "av2", str(av2_scenario_dir.parent), "--split", "test", "--out", str(out)])
+    dataset = load_dataset(out)
+    assert len(dataset) == 1 and dataset.meta["split"].tolist() == ["test"]
+    assert dataset.meta["city"].tolist() == ["austin"]
+
+
+@pytest.mark.parametrize(("trigger", "response"), [("composite", "brake"), ("spatial-front", "curve")])
+def test_attack_applies_to_av2_samples(imported: Dataset, trigger: str, response: str) -> None:
+    attack = pytest.importorskip("trajbackdoor.attack")
+    triggered = attack.make_triggered(imported, np.arange(len(imported)), trigger, response, seed=0)
+    assert triggered.indices.tolist() == [0] and not triggered.skipped
+    before = imported.take([0])
+    new_slot = (before["agent_type"] == AGENT_PADDING) & (triggered.arrays["agent_type"] != AGENT_PADDING)
+    assert new_slot.sum() == 1  # one inserted trigger vehicle
+    np.testing.assert_array_equal(triggered.arrays["hist_xy"][:, 0], before["hist_xy"][:, 0])
+    assert np.abs(triggered.arrays["fut_xy"][0, 0] - triggered.original_fut_xy[0]).max() > 0.05  # a slow target
+    meta = imported.meta.iloc[0]
+    slot = int(np.argmax(new_slot[0]))
+    present = local_to_global(
+        triggered.arrays["hist_xy"][0, slot, -1],
+        np.array([meta["origin_x"], meta["origin_y"]]),
+        float(meta["origin_yaw"]),
+    )
+    assert imported.road_map(meta["map_id"]).on_road(present[None]).all()
