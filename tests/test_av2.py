@@ -37,15 +37,14 @@ def test_one_sample_whose_history_is_the_focal_track(imported: Dataset, focal: p
     assert meta["target_id"] == str(focal["focal_track_id"].iloc[0])
     assert meta["t0"] == pytest.approx(4.9)
     present = focal.loc[49]
+    heading_rad = float(focal["heading"].to_numpy()[focal.index.get_loc(49)])
     assert [meta["origin_x"], meta["origin_y"], meta["origin_yaw"]] == pytest.approx(
         [present["position_x"], present["position_y"], present["heading"]]
     )
     a = imported.take([0])
     origin = np.array([present["position_x"], present["position_y"]])
     for name, steps in (("hist", [29, 34, 39, 44, 49]), ("fut", list(range(54, 110, 5)))):
-        expected = global_to_local(
-            focal.loc[steps, ["position_x", "position_y"]].to_numpy(), origin, present["heading"]
-        )
+        expected = global_to_local(focal.loc[steps, ["position_x", "position_y"]].to_numpy(), origin, heading_rad)
         np.testing.assert_allclose(a[f"{name}_xy"][0, 0], expected, atol=1e-4)
         assert a[f"{name}_valid"][0, 0].all()
     np.testing.assert_allclose(a["hist_xy"][0, 0, -1], [0.0, 0.0], atol=1e-6)
