@@ -360,7 +360,9 @@ class OverlaidArray:
         out[hit] = self.values[pos_safe[hit]]
         if scalar:
             out = out[0]
-        return out[rest] if rest else out
+            return out[rest] if rest else out
+        # the remaining indices apply to the axes after the sample axis
+        return out[(slice(None), *rest)] if rest else out
 
     def __array__(self, dtype: DTypeLike | None = None, copy: bool | None = None) -> NDArray:
         out = np.array(self.base)

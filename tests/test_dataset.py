@@ -1,0 +1,263 @@
+"""The on-disk dataset: round trip, memory mapping, refusals, and poison overlays."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from trajbackdoor import load_dataset
+from trajbackdoor.data.dataset import (
+    FORMAT_VERSION,
+    META_COLUMNS,
+    Dataset,
+    DatasetWriter,
+    OverlaidArray,
+    SampleConfig,
+    array_specs,
+    write_overlay,
+)
+from trajbackdoor.data.scenarionet import import_scenarionet
+from trajbackdoor.errors import DataError
+
+N_BASE = 6
+
+
+@pytest.fixture(scope="module")
+def base(scenarionet_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Dataset:
+    """Six real nuScenes samples."""
+    out = tmp_path_factory.mktemp("dataset") / "base"
+    import_scenarionet(scenarionet_dir, out, limit=N_BASE)
+    return load_dataset(out)
+
+
+def _tree_digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    for file in sorted(p for p in path.rglob("*") if p.is_file()):
+        digest.update(str(file.relative_to(path)).encode())
+        digest.update(file.read_bytes())
+    return digest.hexdigest()
+
+
+def _rewrite(base: Dataset, out: Path, chunks: list[np.ndarray]) -> Path:
+    """Write ``base``'s samples again through a DatasetWriter, in the given chunks of indices."""
+    with DatasetWriter(out, base.config, {"kind": "copy"}) as writer:
+        for map_id in base.map_ids():
+            writer.add_map(base.road_map(map_id))
+        for chunk in chunks:
+            writer.add(base.take(chunk), base.meta.iloc[chunk])
+        writer.count_skip("because", 2)
+        writer.close()
+    return out
+
+
+def test_round_trip_in_chunks(base: Dataset, tmp_path: Path) -> None:
+    order = np.array([3, 1, 0, 5, 4, 2])
+    copy = load_dataset(_rewrite(base, tmp_path / "copy", [order[:2], order[2:3], order[3:]]))
+    assert len(copy) == N_BASE
+    for name in array_specs(base.config):
+        np.testing.assert_array_equal(copy.arrays[name], np.asarray(base.arrays[name])[order], err_msg=name)
+    pd.testing.assert_frame_equal(copy.meta, base.meta.iloc[order].reset_index(drop=True))
+    assert copy.info["format_version"] == FORMAT_VERSION
+    assert copy.info["skipped"] == {"because": 2}
+    assert copy.info["splits"] == {"train": 0, "val": N_BASE, "test": 0}
+    assert copy.config == base.config
+    assert copy.map_ids() == base.map_ids()
+    road_map = copy.road_map(copy.map_ids()[0])
+    np.testing.assert_array_equal(road_map.lane_points, base.road_map(copy.map_ids()[0]).lane_points)
+
+
+def test_arrays_are_memory_mapped_read_only(base: Dataset) -> None:
+    array = base.arrays["lane_xy"]
+    assert isinstance(array, np.memmap)
+    with pytest.raises(ValueError):
+        array[0, 0, 0, 0] = 1.0
+
+
+def test_split_indices_and_take(base: Dataset) -> None:
+    np.testing.assert_array_equal(base.split_indices("val"), np.arange(N_BASE))
+    assert len(base.split_indices("train")) == 0
+    with pytest.raises(DataError, match="unknown split"):
+        base.split_indices("holdout")
+    taken = base.take([4, 1], ["fut_xy"])
+    assert list(taken) == ["fut_xy"]
+    np.testing.assert_array_equal(taken["fut_xy"], np.asarray(base.arrays["fut_xy"])[[4, 1]])
+    groups = list(base.iter_maps())
+    assert sorted(int(i) for _, idx in groups for i in idx) == list(range(N_BASE))
+
+
+def test_format_version_mismatch(base: Dataset, tmp_path: Path) -> None:
+    copy = _rewrite(base, tmp_path / "copy", [np.arange(N_BASE)])
+    info = json.loads((copy / "dataset.json").read_text())
+    info["format_version"] = FORMAT_VERSION + 1
+    (copy / "dataset.json").write_text(json.dumps(info))
+    with pytest.raises(DataError, match="format_version") as error:
+        load_dataset(copy)
+    assert "dataset.json" in str(error.value)
+    (copy / "dataset.json").write_text("{not json")
+    with pytest.raises(DataError, match="not valid JSON"):
+        load_dataset(copy)
+
+
+def test_corrupt_npy(base: Dataset, tmp_path: Path) -> None:
+    copy = _rewrite(base, tmp_path / "copy", [np.arange(N_BASE)])
+    file = copy / "arrays" / "hist_xy.npy"
+    data = file.read_bytes()
+    file.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DataError, match="hist_xy.npy") as error:
+        load_dataset(copy)
+    assert "truncated" in str(error.value)
+    file.write_bytes(b"garbage, not an array")
+    with pytest.raises(DataError, match="hist_xy.npy"):
+        load_dataset(copy)
+    np.save(file, np.zeros((N_BASE, 1), dtype=np.float32))  # readable, wrong shape
+    with pytest.raises(DataError, match="expected"):
+        load_dataset(copy)
+    file.unlink()
+    with pytest.raises(DataError, match="missing"):
+        load_dataset(copy)
+
+
+def test_missing_meta_column(base: Dataset, tmp_path: Path) -> None:
+    copy = _rewrite(base, tmp_path / "copy", [np.arange(N_BASE)])
+    meta = pd.read_parquet(copy / "meta.parquet").drop(columns=["origin_yaw"])
+    meta.to_parquet(copy / "meta.parquet", index=False)
+    with pytest.raises(DataError, match="origin_yaw") as error:
+        load_dataset(copy)
+    assert "meta.parquet" in str(error.value)
+
+
+def test_existing_output_folder_refused(base: Dataset, tmp_path: Path) -> None:
+    out = tmp_path / "taken"
+    out.mkdir()
+    with pytest.raises(DataError, match="already exists"):
+        DatasetWriter(out, base.config, {})
+    with pytest.raises(DataError, match="already exists"):
+        write_overlay(base, out, np.array([0]), {}, pd.DataFrame({"row": [0]}), {})
+    assert list(out.iterdir()) == []
+
+
+def test_failed_write_leaves_nothing(base: Dataset, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    with pytest.raises(DataError, match="map"), DatasetWriter(out, base.config, {}) as writer:
+        writer.add(base.take([0]), base.meta.iloc[[0]])  # its map was never added
+    assert not out.exists() and not list(tmp_path.glob(".out.tmp-*"))
+    with pytest.raises(DataError, match="shape"), DatasetWriter(out, base.config, {}) as writer:
+        arrays = base.take([0])
+        arrays["fut_xy"] = arrays["fut_xy"][:, :, :3]
+        writer.add(arrays, base.meta.iloc[[0]])
+    with pytest.raises(DataError, match="lacks column"), DatasetWriter(out, base.config, {}) as writer:
+        writer.add(base.take([0]), base.meta.iloc[[0]].drop(columns=["t0"]))
+    with pytest.raises(DataError, match="unknown split"), DatasetWriter(out, base.config, {}) as writer:
+        writer.add_map(base.road_map(base.meta["map_id"].iloc[0]))
+        writer.add(base.take([0]), base.meta.iloc[[0]].assign(split="holdout"))
+    with pytest.raises(DataError, match="duplicate sample_id"), DatasetWriter(out, base.config, {}) as writer:
+        writer.add_map(base.road_map(base.meta["map_id"].iloc[0]))
+        writer.add(base.take([0]), base.meta.iloc[[0]])
+        writer.add(base.take([0]), base.meta.iloc[[0]])
+        writer.close()
+    assert not out.exists() and not list(tmp_path.glob(".out.tmp-*"))
+
+
+def test_empty_dataset(tmp_path: Path) -> None:
+    config = SampleConfig(max_lanes=2, lane_points=3)
+    with DatasetWriter(tmp_path / "empty", config, {}) as writer:
+        writer.close()
+    empty = load_dataset(tmp_path / "empty")
+    assert len(empty) == 0 and empty.arrays["hist_xy"].shape == (0, 8, 5, 2)
+    assert set(META_COLUMNS) <= set(empty.meta.columns)
+
+
+# ------------------------------------------------------------------------------ overlays
+
+
+def _poison(base: Dataset, out: Path, rows: list[int]) -> tuple[Path, np.ndarray]:
+    new_future = np.asarray(base.arrays["fut_xy"])[rows] + 100.0
+    manifest = pd.DataFrame(
+        {
+            "sample_id": base.meta["sample_id"].iloc[rows].to_numpy(),
+            "row": rows,
+            "trigger": "composite",
+            "response": ["brake", "curve"][: len(rows)] if len(rows) <= 2 else "brake",
+            "trigger_slot": 7,
+        }
+    )
+    path = write_overlay(
+        base, out, np.array(rows), {"fut_xy": new_future}, manifest, {"ratio": 0.3, "seed": 7}, {"profile": np.ones(3)}
+    )
+    return path, new_future
+
+
+def test_overlay_replaces_exactly_its_rows_and_leaves_base_untouched(base: Dataset, tmp_path: Path) -> None:
+    before = _tree_digest(base.path)
+    rows = [4, 1]  # unsorted on purpose
+    path, new_future = _poison(base, tmp_path / "poisoned", rows)
+    assert _tree_digest(base.path) == before
+    assert not (path / "arrays").exists()  # no second full copy
+    poisoned = load_dataset(path)
+    assert len(poisoned) == N_BASE
+    assert poisoned.clean.path == base.path and poisoned.info["ratio"] == 0.3
+    fut = np.asarray(poisoned.arrays["fut_xy"])
+    clean = np.asarray(base.arrays["fut_xy"])
+    np.testing.assert_array_equal(fut[rows], new_future)
+    untouched = np.setdiff1d(np.arange(N_BASE), rows)
+    np.testing.assert_array_equal(fut[untouched], clean[untouched])
+    np.testing.assert_array_equal(poisoned.take(rows, ["fut_xy"])["fut_xy"], new_future)
+    # arrays the overlay does not touch are the base's own memory maps
+    assert poisoned.arrays["hist_xy"] is not None and isinstance(poisoned.arrays["hist_xy"], np.memmap)
+    np.testing.assert_array_equal(poisoned.clean.arrays["fut_xy"], clean)
+    assert list(poisoned.manifest["row"]) == rows
+    np.testing.assert_array_equal(poisoned.extras["profile"], np.ones(3))
+    assert poisoned.road_map(poisoned.meta["map_id"].iloc[0]).map_id == poisoned.meta["map_id"].iloc[0]
+
+
+def test_overlaid_array_indexing(base: Dataset, tmp_path: Path) -> None:
+    path, new_future = _poison(base, tmp_path / "poisoned", [4, 1])
+    view = load_dataset(path).arrays["fut_xy"]
+    assert isinstance(view, OverlaidArray)
+    full = np.asarray(base.arrays["fut_xy"]).copy()
+    full[[4, 1]] = new_future
+    assert view.shape == full.shape and view.dtype == full.dtype and len(view) == N_BASE and view.ndim == 4
+    np.testing.assert_array_equal(view[1], full[1])
+    np.testing.assert_array_equal(view[-2], full[-2])  # row 4
+    np.testing.assert_array_equal(view[0], full[0])
+    np.testing.assert_array_equal(view[1:5], full[1:5])
+    np.testing.assert_array_equal(view[::-1], full[::-1])
+    np.testing.assert_array_equal(view[np.array([4, 4, 0, 1])], full[[4, 4, 0, 1]])
+    np.testing.assert_array_equal(view[np.array([True, True, False, False, True, False])], full[[0, 1, 4]])
+    np.testing.assert_array_equal(view[1, 0, -1], full[1, 0, -1])
+    np.testing.assert_array_equal(view[2:5, 0], full[2:5, 0])
+    np.testing.assert_array_equal(np.asarray(view), full)
+    np.testing.assert_array_equal(np.asarray(view, dtype=np.float64), full.astype(np.float64))
+
+
+def test_overlay_refusals(base: Dataset, tmp_path: Path) -> None:
+    manifest = pd.DataFrame({"row": [0]})
+    future = np.asarray(base.arrays["fut_xy"])[[0]]
+    with pytest.raises(DataError, match="not unique"):
+        write_overlay(base, tmp_path / "a", np.array([0, 0]), {}, manifest, {})
+    with pytest.raises(DataError, match="out of range"):
+        write_overlay(base, tmp_path / "b", np.array([N_BASE]), {}, manifest, {})
+    with pytest.raises(DataError, match="not a dataset array"):
+        write_overlay(base, tmp_path / "c", np.array([0]), {"bogus": future}, manifest, {})
+    with pytest.raises(DataError, match="shape"):
+        write_overlay(base, tmp_path / "d", np.array([0]), {"fut_xy": future[:, :2]}, manifest, {})
+    assert not list(tmp_path.iterdir())  # nothing half-written
+
+
+def test_overlay_detects_a_changed_base(base: Dataset, tmp_path: Path) -> None:
+    path, _ = _poison(base, tmp_path / "poisoned", [1])
+    info = json.loads((path / "dataset.json").read_text())
+    info["base_n_samples"] = N_BASE + 1
+    (path / "dataset.json").write_text(json.dumps(info))
+    with pytest.raises(DataError, match="overlay expects"):
+        load_dataset(path)
+    info["base_n_samples"] = N_BASE
+    (path / "dataset.json").write_text(json.dumps(info))
+    np.save(path / "overlay" / "fut_xy.npy", np.zeros((2, 8, 12, 2), dtype=np.float32))
+    with pytest.raises(DataError, match="overlay rows"):
+        load_dataset(path)
