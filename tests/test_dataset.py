@@ -108,11 +108,11 @@ def test_corrupt_npy(base: Dataset, tmp_path: Path) -> None:
     file = copy / "arrays" / "hist_xy.npy"
     data = file.read_bytes()
     file.write_bytes(data[: len(data) // 2])
-    with pytest.raises(DataError, match="hist_xy.npy") as error:
+    with pytest.raises(DataError, match=r"hist_xy\.npy") as error:
         load_dataset(copy)
     assert "truncated" in str(error.value)
     file.write_bytes(b"garbage, not an array")
-    with pytest.raises(DataError, match="hist_xy.npy"):
+    with pytest.raises(DataError, match=r"hist_xy\.npy"):
         load_dataset(copy)
     np.save(file, np.zeros((N_BASE, 1), dtype=np.float32))  # readable, wrong shape
     with pytest.raises(DataError, match="expected"):
