@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import os
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -181,7 +182,7 @@ class RoadMap:
                 map_id = str(npz["map_id"])
         except DataError:
             raise
-        except (OSError, ValueError, EOFError) as exc:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # a truncated .npz is a bad zip
             raise DataError(f"{path}: cannot read map file ({exc})") from exc
         road_map = cls(map_id=map_id, **values)
         road_map.validate(str(path))
