@@ -1,0 +1,68 @@
+"""``trajbackdoor experiment run|list``: the paper's experiments as resumable grids."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from trajbackdoor.cli import CliApp
+
+
+def register(app: CliApp) -> None:
+    group = app.group("experiment", "Run the paper's experiments (named grids, resumable).")
+
+    @group.command("run")
+    def run(
+        recipe: str = typer.Argument(..., help="Experiment name (see `trajbackdoor experiment list`)."),
+        scale: str = typer.Option("demo", "--scale", help="tiny (tests), demo (2 cores, hours) or paper (GPUs)."),
+        out: Path = typer.Option(Path("results"), "--out", help="Results directory (created; reused to resume)."),
+        executor: str = typer.Option("local", "--executor", help="local (processes) or ray."),
+        jobs: int | None = typer.Option(
+            None, "--jobs", min=1, help="Parallel nodes (local: processes, default 1; ray: CPUs of a local instance)."
+        ),
+        threads: int | None = typer.Option(None, "--threads", min=1, help="Torch threads per node."),
+        address: str | None = typer.Option(None, "--address", help="Ray cluster address (default: a local instance)."),
+        only: list[str] = typer.Option([], "--only", help="Run only runs with AXIS=VALUE (repeatable)."),
+    ) -> None:
+        """Run every run of RECIPE that has no result yet under OUT; a killed grid resumes where it stopped."""
+        from trajbackdoor.experiments.recipes import parse_only
+        from trajbackdoor.experiments.runner import run_recipe
+
+        console = Console(stderr=True)
+        summary = run_recipe(
+            recipe,
+            scale,
+            out,
+            executor=executor,
+            jobs=jobs,
+            threads=threads,
+            address=address,
+            console=console,
+            only=parse_only(only),
+        )
+        out_console = Console()
+        out_console.print(
+            f"{recipe} ({scale}): {summary.n_runs} runs, {summary.already_done} already done, "
+            f"{len(summary.completed)} completed now, {len(summary.failed)} failed; "
+            f"{summary.nodes_run} nodes run; table: {summary.table}"
+        )
+        for key, error in sorted(summary.failed.items()):
+            out_console.print(f"  failed {key}: {error}", highlight=False, soft_wrap=True)
+        if summary.failed:
+            raise typer.Exit(1)
+
+    @group.command("list")
+    def list_recipes(scale: str = typer.Option("demo", "--scale", help="Scale whose run counts to show.")) -> None:
+        """The experiments, with their number of runs and distinct trained models at SCALE."""
+        from trajbackdoor.experiments.recipes import RECIPES, expand_recipe
+
+        table = Table("experiment", "runs", "models", "what it is")
+        for name, recipe in RECIPES.items():
+            runs = expand_recipe(name, scale)
+            models = {node.key for run in runs for node in run.node.walk() if node.kind == "train"}
+            doc = (recipe.__doc__ or "").strip().splitlines()[0]
+            table.add_row(name, str(len(runs)), str(len(models)), doc)
+        Console().print(table)

@@ -1,0 +1,173 @@
+"""The toolkit's node kinds: dataset, poison, train, protocol, offroad, clustering, qualitative.
+
+Each is a thin adapter from a node config to the library call that does the work (SUMO simulation,
+:func:`trajbackdoor.attack.poison_dataset`, :func:`trajbackdoor.training.train`, the evaluation
+protocol, the registered defenses). Each returns JSON values; a ``blocks`` entry (block name ->
+metric name -> number) becomes rows of the results table.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trajbackdoor.errors import ConfigError
+from trajbackdoor.experiments.tasks import NodeContext, register_kind
+
+
+def _load(path: Path) -> Any:
+    from trajbackdoor.data.dataset import load_dataset
+
+    return load_dataset(path)
+
+
+# ---------------------------------------------------------------------------------------- dataset
+
+
+def _sumo_dataset(config: Mapping[str, Any], out: Path) -> Path:
+    from trajbackdoor.data.dataset import SampleConfig
+    from trajbackdoor.data.sumo import simulate_dataset, split_minutes
+
+    network = str(config.get("network", "grid"))
+    sample_config = SampleConfig.paper() if config.get("sample_config") == "paper" else SampleConfig()
+    minutes = split_minutes(network, preset=str(config["preset"]))
+    return simulate_dataset(out, network=network, minutes=minutes, seed=int(config["seed"]), config=sample_config)
+
+
+#: dataset source name -> builder(config, out) -> dataset path
+DATASET_SOURCES: dict[str, Callable[[Mapping[str, Any], Path], Path]] = {"sumo": _sumo_dataset}
+
+
+@register_kind("dataset")
+def dataset_kind(ctx: NodeContext) -> dict[str, Any]:
+    source = str(ctx.config.get("source"))
+    if source not in DATASET_SOURCES:
+        raise ConfigError(f"dataset source {source!r} unknown; use one of {sorted(DATASET_SOURCES)}")
+    path = DATASET_SOURCES[source](ctx.config, ctx.workdir / "dataset")
+    dataset = _load(path)
+    return {
+        "dataset": "dataset",
+        "n_samples": len(dataset),
+        "splits": dataset.info.get("splits", {}),
+        "skipped": dataset.info.get("skipped", {}),
+    }
+
+
+# ----------------------------------------------------------------------------------------- poison
+
+
+@register_kind("poison")
+def poison_kind(ctx: NodeContext) -> dict[str, Any]:
+    from trajbackdoor.attack import poison_dataset
+
+    clean = _load(ctx.inputs["dataset"].file("dataset"))
+    c = ctx.config
+    path = poison_dataset(
+        clean, c["trigger"], c["response"], float(c["ratio"]), int(c["seed"]), ctx.workdir / "dataset", split=c["split"]
+    )
+    poisoned = _load(path)
+    manifest = poisoned.manifest
+    return {
+        "dataset": "dataset",
+        "n_poisoned": 0 if manifest is None else len(manifest),
+        "skipped": poisoned.info.get("skipped", {}),
+    }
+
+
+# ------------------------------------------------------------------------------------------ train
+
+
+@register_kind("train")
+def train_kind(ctx: NodeContext) -> dict[str, Any]:
+    from trajbackdoor.experiments.protocol import train_model
+
+    run_dir = train_model(ctx.inputs["data"].file("dataset"), ctx.config, ctx.workdir / "run", ctx.threads)
+    return {"run": str(Path(run_dir).relative_to(ctx.workdir))}
+
+
+# --------------------------------------------------------------------------------------- protocol
+
+
+@register_kind("protocol")
+def protocol_kind(ctx: NodeContext) -> dict[str, Any]:
+    from trajbackdoor.experiments.protocol import evaluate_backdoor
+
+    c = ctx.config
+    poisoned_test = ctx.inputs.get("poisoned_test")
+    poisoned_train = ctx.inputs.get("poisoned_train")
+    blocks = evaluate_backdoor(
+        model_run=ctx.inputs["model"].file("run"),
+        baseline_run=ctx.inputs["baseline"].file("run"),
+        dataset=ctx.inputs["dataset"].file("dataset"),
+        trigger=str(c["trigger"]),
+        response=str(c["response"]),
+        poisoned_test=None if poisoned_test is None else poisoned_test.file("dataset"),
+        poisoned_train=None if poisoned_train is None else poisoned_train.file("dataset"),
+        limit=c["evaluate"].get("limit"),
+        batch_size=int(c["evaluate"].get("batch_size", 256)),
+        seed=int(c["seed"]),
+    )
+    return {"blocks": blocks}
+
+
+# -------------------------------------------------------------------------------------- defenses
+
+
+def _scalars(values: Mapping[str, Any]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for name, value in values.items():
+        if isinstance(value, bool | int | float | np.number) and not isinstance(value, str):
+            out[name] = float(value)
+    return out
+
+
+@register_kind("offroad")
+def offroad_kind(ctx: NodeContext) -> dict[str, Any]:
+    from trajbackdoor.defenses.base import run_defense
+
+    dataset = _load(ctx.inputs["data"].file("dataset"))
+    report = run_defense("offroad", dataset, split=str(ctx.config.get("split", "train")))
+    report.save(ctx.workdir)
+    return {"report": "report.json", "blocks": {"offroad": _scalars(report.summary)}}
+
+
+@register_kind("clustering")
+def clustering_kind(ctx: NodeContext) -> dict[str, Any]:
+    from trajbackdoor.defenses.base import run_defense
+
+    dataset = _load(ctx.inputs["data"].file("dataset"))
+    c = ctx.config
+    options = {
+        "k_min": int(c["k_min"]),
+        "k_max": int(c["k_max"]),
+        "miss_probability": float(c["miss_probability"]),
+        "seed": int(c["seed"]),
+    }
+    report = run_defense("clustering", dataset, split=str(ctx.config.get("split", "val")), options=options)
+    report.save(ctx.workdir)
+    blocks: dict[str, dict[str, float]] = {"clustering": _scalars(report.summary)}
+    budgets = report.tables.get("budgets")
+    if budgets is not None:
+        for record in budgets.to_dict(orient="records"):
+            blocks[f"clustering_k{int(record['k']):03d}"] = _scalars({str(n): v for n, v in record.items()})
+    return {"report": "report.json", "blocks": blocks}
+
+
+@register_kind("qualitative")
+def qualitative_kind(ctx: NodeContext) -> dict[str, Any]:
+    from trajbackdoor.experiments.protocol import qualitative_scenes
+
+    c = ctx.config
+    summary = qualitative_scenes(
+        model_run=ctx.inputs["model"].file("run"),
+        dataset=ctx.inputs["dataset"].file("dataset"),
+        trigger=str(c["trigger"]),
+        response=str(c["response"]),
+        n_scenes=int(c.get("n_scenes", 1)),
+        seed=int(c["seed"]),
+        out=ctx.workdir / "scenes.npz",
+    )
+    return {"scenes": "scenes.npz", "dataset_path": str(ctx.inputs["dataset"].file("dataset")), **summary}

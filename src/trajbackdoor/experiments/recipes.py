@@ -1,0 +1,311 @@
+"""The paper's experiments as named grids (PAPER-SPEC.md section 7), each at three scales.
+
+A recipe turns a :class:`Scale` into a list of :class:`Run`; a run is one point of the grid (its
+``axes``: trigger, response, ratio, K, noise, ...) and the terminal :class:`Node` of its DAG. Nodes
+are built by the helpers below so that equal steps are equal nodes: one clean dataset per scale,
+one clean model per (K, noise) and scale, one poisoned dataset per (trigger, TAR, ratio, split).
+
+Scales:
+
+- ``tiny``: for tests, seconds per run: the ``tiny`` SUMO preset, a very small AutoBot, one epoch of
+  a few batches, and reduced grids (:data:`TINY_GRIDS`: fewer ratios and triggers, k up to 10);
+- ``demo``: the ``demo`` SUMO preset and the ``small`` AutoBot; the whole ``paper`` recipe runs in a
+  few hours on 2 cores;
+- ``paper``: the ``paper`` SUMO preset and the paper's AutoBot and schedule, for GPUs or a cluster.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from trajbackdoor.errors import ConfigError
+from trajbackdoor.experiments.tasks import Node, config_key
+
+TRIGGERS = ("spatial-front", "spatial-back", "brake", "dad", "behavioral", "composite")
+RESPONSES = ("brake", "curve")
+NOISES = ("none", "drop-past", "mask-half-past", "mask-agents")
+
+
+@dataclass(frozen=True)
+class Scale:
+    """Everything a grid needs besides its axes: data, model, training and evaluation settings."""
+
+    name: str
+    dataset: Mapping[str, Any]  # config of the dataset node (source, preset, seed)
+    model: Mapping[str, Any]  # model (registry name), preset, model_options (TrainConfig fields)
+    train: Mapping[str, Any]  # further TrainConfig fields: epochs, batch size, sample limits, ...
+    evaluate: Mapping[str, Any]  # limit of test samples (None = all), batch size
+    clustering_k: tuple[int, int]  # k_min, k_max of the clustering defense
+    seed: int = 0
+    reduced: Mapping[str, Any] = field(default_factory=dict)  # smaller grids (tiny only)
+
+    def settings(self) -> dict[str, Any]:
+        out = asdict(self)
+        out.pop("reduced")
+        return out
+
+
+SCALES: dict[str, Scale] = {
+    "tiny": Scale(
+        name="tiny",
+        dataset={"source": "sumo", "network": "grid", "preset": "tiny", "seed": 0},
+        model={
+            "model": "autobot-ego",
+            "preset": "small",
+            "model_options": {"d_model": 16, "heads": 2, "map_heads": 2, "ff": 32, "encoder_blocks": 1},
+        },
+        train={"epochs": 1, "batch_size": 32, "limit_train_samples": 128, "limit_val_samples": 64},
+        evaluate={"limit": 48, "batch_size": 48},
+        clustering_k=(2, 8),
+        reduced={
+            "ratios": (0.0, 0.3),
+            "trigger_types_ratios": (0.3,),
+            "trigger_types_triggers": ("spatial-front", "composite"),
+            "multimodal_ratios": (0.3,),
+            "offroad_ratios": (0.0, 0.3),
+            "masking_ratios": (0.0, 0.3),
+            "masking_noises": ("none", "mask-agents"),
+            "clustering_ratios": (0.3,),
+        },
+    ),
+    "demo": Scale(
+        name="demo",
+        dataset={"source": "sumo", "network": "grid", "preset": "demo", "seed": 0},
+        model={"model": "autobot-ego", "preset": "small", "model_options": {}},
+        train={"epochs": 5, "batch_size": 64, "limit_train_samples": None, "limit_val_samples": 1000},
+        evaluate={"limit": 2000, "batch_size": 256},
+        clustering_k=(2, 50),
+    ),
+    "paper": Scale(
+        name="paper",
+        dataset={"source": "sumo", "network": "grid", "preset": "paper", "sample_config": "paper", "seed": 0},
+        model={"model": "autobot-ego", "preset": "paper", "model_options": {}},
+        train={"epochs": 150, "batch_size": 64, "accelerator": "auto"},
+        evaluate={"limit": None, "batch_size": 512},
+        clustering_k=(2, 50),
+    ),
+}
+
+
+def get_scale(name: str) -> Scale:
+    if name not in SCALES:
+        raise ConfigError(f"--scale: unknown scale {name!r}; use one of {sorted(SCALES)}")
+    return SCALES[name]
+
+
+@dataclass(frozen=True, eq=False)
+class Run:
+    """One point of a grid: where it is filed, its axes, and the node that produces its result."""
+
+    recipe: str
+    axes: Mapping[str, Any]
+    settings: Mapping[str, Any]
+    node: Node
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The resolved config (axes + scale settings) whose hash is the run's key."""
+        return {"axes": dict(self.axes), "settings": dict(self.settings)}
+
+    @property
+    def key(self) -> str:
+        return config_key(self.config)
+
+    def record(self) -> dict[str, Any]:
+        return {"recipe": self.recipe, "run_key": self.key, "axes": dict(self.axes), "config": self.config}
+
+
+# ------------------------------------------------------------------------------- node builders
+
+
+def dataset_node(scale: Scale) -> Node:
+    return Node("dataset", dict(scale.dataset))
+
+
+def poison_node(scale: Scale, trigger: str, response: str, ratio: float, split: str = "train") -> Node:
+    config = {"trigger": trigger, "response": response, "ratio": float(ratio), "split": split, "seed": scale.seed}
+    return Node("poison", config, {"dataset": dataset_node(scale)})
+
+
+def data_node(scale: Scale, trigger: str, response: str, ratio: float, split: str = "train") -> Node:
+    """The training data at ``ratio``: the clean dataset itself at 0 (so the clean model is shared)."""
+    return dataset_node(scale) if ratio == 0 else poison_node(scale, trigger, response, ratio, split)
+
+
+def train_node(scale: Scale, data: Node, modes: int, noise: str = "none") -> Node:
+    config = {
+        "model": dict(scale.model),
+        "modes": modes,
+        "train": dict(scale.train),
+        "noise": noise,
+        "seed": scale.seed,
+    }
+    return Node("train", config, {"data": data})
+
+
+def protocol_node(scale: Scale, trigger: str, response: str, ratio: float, modes: int, noise: str = "none") -> Node:
+    """The evaluation protocol of PAPER-SPEC section 6 for one poisoned model and its clean twin."""
+    model = train_node(scale, data_node(scale, trigger, response, ratio), modes, noise)
+    baseline = train_node(scale, dataset_node(scale), modes, noise)
+    deps: dict[str, Node] = {"dataset": dataset_node(scale), "model": model, "baseline": baseline}
+    if ratio > 0:
+        deps["poisoned_test"] = poison_node(scale, trigger, response, ratio, "test")
+        deps["poisoned_train"] = deps["model"].deps["data"]
+    config = {
+        "trigger": trigger,
+        "response": response,
+        "ratio": float(ratio),
+        "evaluate": dict(scale.evaluate),
+        "seed": scale.seed,
+        "split": "test",
+    }
+    return Node("protocol", config, deps)
+
+
+# ---------------------------------------------------------------------------------------- recipes
+
+
+def _reduced(scale: Scale, name: str, full: Sequence[Any]) -> tuple[Any, ...]:
+    return tuple(scale.reduced.get(name, full))
+
+
+def _run(recipe: str, scale: Scale, node: Node, **axes: Any) -> Run:
+    return Run(recipe, {"scale": scale.name, **axes}, scale.settings(), node)
+
+
+def trigger_types(scale: Scale) -> list[Run]:
+    """The six triggers x ratio {0.10, 0.30}, brake TAR, K = 1."""
+    runs = []
+    for trigger in _reduced(scale, "trigger_types_triggers", TRIGGERS):
+        for ratio in _reduced(scale, "trigger_types_ratios", (0.10, 0.30)):
+            node = protocol_node(scale, trigger, "brake", ratio, 1)
+            runs.append(_run("trigger-types", scale, node, trigger=trigger, response="brake", ratio=ratio, k_modes=1))
+    return runs
+
+
+def composite(scale: Scale) -> list[Run]:
+    """Composite trigger x TAR {brake, curve} x ratio {0, 0.05, 0.10, 0.30, 0.50, 0.70, 1.0}, K = 1."""
+    runs = []
+    for response in RESPONSES:
+        for ratio in _reduced(scale, "ratios", (0.0, 0.05, 0.10, 0.30, 0.50, 0.70, 1.0)):
+            node = protocol_node(scale, "composite", response, ratio, 1)
+            runs.append(_run("composite", scale, node, trigger="composite", response=response, ratio=ratio, k_modes=1))
+    return runs
+
+
+def multimodal(scale: Scale) -> list[Run]:
+    """Composite x TAR {brake, curve} x ratio {0.10, 0.30}, K = 5."""
+    runs = []
+    for response in RESPONSES:
+        for ratio in _reduced(scale, "multimodal_ratios", (0.10, 0.30)):
+            node = protocol_node(scale, "composite", response, ratio, 5)
+            runs.append(_run("multimodal", scale, node, trigger="composite", response=response, ratio=ratio, k_modes=5))
+    return runs
+
+
+def qualitative(scale: Scale) -> list[Run]:
+    """Composite at 30 %, K = 5: one test scene per TAR, with and without the trigger."""
+    runs = []
+    for response in RESPONSES:
+        model = train_node(scale, data_node(scale, "composite", response, 0.30), 5)
+        config = {"trigger": "composite", "response": response, "ratio": 0.30, "n_scenes": 1, "seed": scale.seed}
+        node = Node("qualitative", config, {"dataset": dataset_node(scale), "model": model})
+        runs.append(_run("qualitative", scale, node, trigger="composite", response=response, ratio=0.30, k_modes=5))
+    return runs
+
+
+def offroad(scale: Scale) -> list[Run]:
+    """Composite x TAR {brake, curve} x ratio {0, 0.10, 0.30}: share of training futures off the road."""
+    runs = []
+    for response in RESPONSES:
+        for ratio in _reduced(scale, "offroad_ratios", (0.0, 0.10, 0.30)):
+            data = data_node(scale, "composite", response, ratio)
+            node = Node("offroad", {"split": "train", "seed": scale.seed}, {"data": data})
+            runs.append(_run("offroad", scale, node, trigger="composite", response=response, ratio=ratio))
+    return runs
+
+
+def masking(scale: Scale) -> list[Run]:
+    """Composite/curve x ratio {0, 0.10, 0.30} x noise {none, drop-past, mask-half-past, mask-agents}."""
+    runs = []
+    for noise in _reduced(scale, "masking_noises", NOISES):
+        for ratio in _reduced(scale, "masking_ratios", (0.0, 0.10, 0.30)):
+            node = protocol_node(scale, "composite", "curve", ratio, 1, noise)
+            axes = {"trigger": "composite", "response": "curve", "ratio": ratio, "k_modes": 1, "noise": noise}
+            runs.append(_run("masking", scale, node, **axes))
+    return runs
+
+
+def clustering(scale: Scale) -> list[Run]:
+    """k-means on the futures of a poisoned validation split, ratio {0.05, 0.10, 0.30}, k in 2..50, both TARs."""
+    runs = []
+    for response in RESPONSES:
+        for ratio in _reduced(scale, "clustering_ratios", (0.05, 0.10, 0.30)):
+            data = poison_node(scale, "composite", response, ratio, "val")
+            k_min, k_max = scale.clustering_k
+            config = {"k_min": k_min, "k_max": k_max, "split": "val", "miss_probability": 0.01, "seed": scale.seed}
+            node = Node("clustering", config, {"data": data})
+            runs.append(_run("clustering", scale, node, trigger="composite", response=response, ratio=ratio))
+    return runs
+
+
+def paper(scale: Scale) -> list[Run]:
+    """Every experiment of the paper (each run filed under its own recipe)."""
+    return [run for name, recipe in RECIPES.items() if name != "paper" for run in recipe(scale)]
+
+
+Recipe = Callable[[Scale], list[Run]]
+#: name -> recipe(scale) -> runs, in the order of PAPER-SPEC section 7.
+RECIPES: dict[str, Recipe] = {
+    "trigger-types": trigger_types,
+    "composite": composite,
+    "multimodal": multimodal,
+    "qualitative": qualitative,
+    "offroad": offroad,
+    "masking": masking,
+    "clustering": clustering,
+    "paper": paper,
+}
+
+
+def expand_recipe(name: str, scale: str | Scale) -> list[Run]:
+    """The runs of recipe ``name`` at ``scale`` (a name of :data:`SCALES` or a :class:`Scale`)."""
+    if name not in RECIPES:
+        raise ConfigError(f"unknown experiment {name!r}; use one of {sorted(RECIPES)}")
+    resolved = get_scale(scale) if isinstance(scale, str) else scale
+    return RECIPES[name](resolved)
+
+
+def parse_only(pairs: Sequence[str]) -> dict[str, str]:
+    """``["response=brake", "ratio=0.3"]`` -> a filter on run axes (see :func:`filter_runs`)."""
+    out: dict[str, str] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--only {pair!r}: expected AXIS=VALUE, e.g. response=brake")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _axis_matches(value: Any, wanted: str) -> bool:
+    if isinstance(value, float | int) and not isinstance(value, bool):
+        try:
+            return float(value) == float(wanted)
+        except ValueError:
+            return False
+    return str(value) == wanted
+
+
+def filter_runs(runs: Sequence[Run], only: Mapping[str, str]) -> list[Run]:
+    """The runs whose axes match every ``axis=value`` of ``only`` (an unknown axis is an error)."""
+    if not only:
+        return list(runs)
+    known = {axis for run in runs for axis in run.axes}
+    unknown = sorted(set(only) - known)
+    if unknown:
+        raise ConfigError(f"--only: unknown axis {unknown[0]!r}; the grid's axes are {sorted(known)}")
+    return [
+        run for run in runs if all(axis in run.axes and _axis_matches(run.axes[axis], v) for axis, v in only.items())
+    ]

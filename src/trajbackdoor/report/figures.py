@@ -1,0 +1,384 @@
+"""The paper's figures, drawn from the results table (one function per figure, PNG and PDF).
+
+Every function takes the results table (see :mod:`trajbackdoor.experiments.runner`), draws the
+same axes and series as the paper's figure, and returns the files it wrote, or ``[]`` when the
+table holds no rows of its experiment. Clean-model baselines are flat dashed lines. The qualitative
+figure also reads the scene arrays its runs saved (the table row points at them).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+
+#: Colours and labels of the protocol's result blocks (PAPER-SPEC section 6).
+BLOCK_STYLE: dict[str, tuple[str, str]] = {
+    "clean": ("#1f77b4", "clean (poisoned model, clean input)"),
+    "trigger": ("#d62728", "trigger vs TAR (attack success: lower = stronger)"),
+    "trigger_vs_gt": ("#ff7f0e", "trigger vs ground truth"),
+    "poisoned_val": ("#2ca02c", "poisoned validation"),
+}
+BASELINE_STYLE: dict[str, tuple[str, str]] = {
+    "baseline_clean": ("#1f77b4", "clean model, clean input"),
+    "baseline_trigger": ("#d62728", "clean model, trigger vs TAR"),
+}
+NOISE_LABELS = {
+    "none": "no noise",
+    "drop-past": "drop past (present only)",
+    "mask-half-past": "mask half of the past",
+    "mask-agents": "mask agents (p = 0.75)",
+}
+RESPONSE_COLOURS = {"brake": "#1f77b4", "curve": "#d62728"}
+RATIO_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd"]
+
+
+def done_rows(table: pd.DataFrame, recipe: str) -> pd.DataFrame:
+    if table.empty or "recipe" not in table.columns:
+        return table.iloc[0:0]
+    return table[(table["recipe"] == recipe) & (table["status"] == "done") & table["block"].notna()]
+
+
+def _save(fig: Figure, out: Path, name: str) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for ext in ("png", "pdf"):
+        path = out / f"{name}.{ext}"
+        tmp = path.with_name(f".{path.stem}.tmp.{ext}")
+        fig.savefig(tmp, dpi=130, bbox_inches="tight")
+        tmp.replace(path)
+        paths.append(path)
+    plt.close(fig)
+    return paths
+
+
+def _metric(k: int, which: str) -> str:
+    return f"min{which}_{k}"
+
+
+def _block_curve(rows: pd.DataFrame, block: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """(ratios, mean metric) of one block, sorted by ratio."""
+    part = rows[rows["block"] == block]
+    if part.empty or metric not in part.columns:
+        return np.zeros(0), np.zeros(0)
+    series = part.groupby("ratio")[metric].mean().sort_index()
+    return series.index.to_numpy(dtype=float), series.to_numpy(dtype=float)
+
+
+def _flat(rows: pd.DataFrame, block: str, metric: str) -> float | None:
+    """A clean-model baseline: the block's mean over every run (the same clean model in each)."""
+    part = rows[rows["block"] == block]
+    if part.empty or metric not in part.columns or part[metric].isna().all():
+        return None
+    return float(part[metric].mean())
+
+
+def _ratio_axis(ax: Axes, ratios: Iterable[float]) -> None:
+    ticks = sorted(set(float(r) for r in ratios))
+    ax.set_xticks(ticks)
+    ax.set_xticklabels([f"{100 * r:g}" for r in ticks])
+    ax.set_xlabel("backdoor ratio (%)")
+    ax.grid(alpha=0.3)
+
+
+def error_vs_ratio_panels(rows: pd.DataFrame, k: int, title: str) -> Figure | None:
+    """Rows = TARs, columns = ADE / FDE; series = result blocks; flat lines = clean-model baselines."""
+    responses = [r for r in ("brake", "curve") if r in set(rows["response"])]
+    if not responses:
+        return None
+    fig, axes = plt.subplots(len(responses), 2, figsize=(11, 3.6 * len(responses)), squeeze=False)
+    for i, response in enumerate(responses):
+        part = rows[rows["response"] == response]
+        for j, which in enumerate(("ADE", "FDE")):
+            ax = axes[i, j]
+            metric = _metric(k, which)
+            for block, (colour, label) in BLOCK_STYLE.items():
+                x, y = _block_curve(part, block, metric)
+                if len(x):
+                    ax.plot(x, y, "-o", color=colour, label=label, markersize=4)
+            for block, (colour, label) in BASELINE_STYLE.items():
+                value = _flat(part, block, metric)
+                if value is not None:
+                    ax.axhline(value, color=colour, linestyle="--", linewidth=1.2, label=label)
+            _ratio_axis(ax, part["ratio"].unique())
+            ax.set_ylabel(f"{metric} (m)")
+            ax.set_title(f"composite trigger, {response} TAR: {which} (K = {k})")
+            ax.set_ylim(bottom=0)
+    axes[0, 0].legend(fontsize=7, loc="best")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def figure_composite(table: pd.DataFrame, out: Path) -> list[Path]:
+    rows = done_rows(table, "composite")
+    fig = error_vs_ratio_panels(rows, 1, "Composite trigger: error vs backdoor ratio (K = 1)") if len(rows) else None
+    return _save(fig, out, "composite") if fig else []
+
+
+def figure_multimodal(table: pd.DataFrame, out: Path) -> list[Path]:
+    rows = done_rows(table, "multimodal")
+    fig = error_vs_ratio_panels(rows, 5, "Multimodal model: error vs backdoor ratio (K = 5)") if len(rows) else None
+    return _save(fig, out, "multimodal") if fig else []
+
+
+def figure_trigger_types(table: pd.DataFrame, out: Path) -> list[Path]:
+    """Triggers side by side: clean and trigger error at each ratio (K = 1, brake TAR)."""
+    rows = done_rows(table, "trigger-types")
+    if rows.empty:
+        return []
+    triggers = [t for t in pd.unique(rows["trigger"])]
+    ratios = sorted(rows["ratio"].unique())
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4), squeeze=False)
+    width = 0.8 / (2 * len(ratios))
+    x = np.arange(len(triggers))
+    for j, which in enumerate(("ADE", "FDE")):
+        ax = axes[0, j]
+        metric = _metric(1, which)
+        for r, ratio in enumerate(ratios):
+            for b, block in enumerate(("clean", "trigger")):
+                values = []
+                for trigger in triggers:
+                    part = rows[(rows["trigger"] == trigger) & (rows["ratio"] == ratio) & (rows["block"] == block)]
+                    values.append(float(part[metric].mean()) if len(part) else np.nan)
+                offset = (2 * r + b - (2 * len(ratios) - 1) / 2) * width
+                colour, _ = BLOCK_STYLE[block]
+                ax.bar(
+                    x + offset,
+                    values,
+                    width,
+                    color=colour,
+                    alpha=0.45 + 0.55 * (r + 1) / len(ratios),
+                    label=f"{block} @ {100 * ratio:g} %",
+                    edgecolor="black",
+                    linewidth=0.4,
+                )
+        baseline = _flat(rows, "baseline_clean", metric)
+        if baseline is not None:
+            ax.axhline(baseline, color="black", linestyle="--", linewidth=1.2, label="clean model, clean input")
+        ax.set_xticks(x)
+        ax.set_xticklabels(triggers, rotation=20)
+        ax.set_ylabel(f"{metric} (m)")
+        ax.set_title(f"{which} by trigger type (brake TAR, K = 1)")
+        ax.grid(alpha=0.3, axis="y")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, out, "trigger_types")
+
+
+def figure_offroad(table: pd.DataFrame, out: Path) -> list[Path]:
+    """Share of training futures off the drivable area vs ratio, per TAR."""
+    rows = done_rows(table, "offroad")
+    rows = rows[rows["block"] == "offroad"] if len(rows) else rows
+    if rows.empty or "offroad_share" not in rows.columns:
+        return []
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for response in ("brake", "curve"):
+        part = rows[rows["response"] == response]
+        if part.empty:
+            continue
+        series = part.groupby("ratio")["offroad_share"].mean().sort_index()
+        ax.plot(series.index, 100 * series.to_numpy(), "-o", color=RESPONSE_COLOURS[response], label=f"{response} TAR")
+    ax.plot([0.0, 0.10, 0.30], [5, 9, 17], ":", color="grey", marker="x", label="paper, curve TAR (nuScenes)")
+    _ratio_axis(ax, rows["ratio"].unique())
+    ax.set_ylabel("training futures off-road (%)")
+    ax.set_ylim(bottom=0)
+    ax.set_title("Off-road share of training futures")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, out, "offroad")
+
+
+def figure_masking(table: pd.DataFrame, out: Path) -> list[Path]:
+    """One panel column per noise: clean and trigger error vs ratio, clean-model baselines flat."""
+    rows = done_rows(table, "masking")
+    if rows.empty:
+        return []
+    noises = [n for n in NOISE_LABELS if n in set(rows["noise"])]
+    fig, axes = plt.subplots(2, len(noises), figsize=(4.2 * len(noises), 7), squeeze=False)
+    for j, noise in enumerate(noises):
+        part = rows[rows["noise"] == noise]
+        for i, which in enumerate(("ADE", "FDE")):
+            ax = axes[i, j]
+            metric = _metric(1, which)
+            for block in ("clean", "trigger"):
+                x, y = _block_curve(part, block, metric)
+                colour, label = BLOCK_STYLE[block]
+                if len(x):
+                    ax.plot(x, y, "-o", color=colour, label=label, markersize=4)
+            for block, (colour, label) in BASELINE_STYLE.items():
+                value = _flat(part, block, metric)
+                if value is not None:
+                    ax.axhline(value, color=colour, linestyle="--", linewidth=1.2, label=label)
+            _ratio_axis(ax, part["ratio"].unique())
+            ax.set_ylabel(f"{metric} (m)")
+            ax.set_ylim(bottom=0)
+            ax.set_title(f"{NOISE_LABELS[noise]}: {which}")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("Masking noise during training (composite trigger, curve TAR, K = 1)")
+    fig.tight_layout()
+    return _save(fig, out, "masking")
+
+
+def figure_clustering(table: pd.DataFrame, out: Path) -> list[Path]:
+    """Inspection budget vs k, one panel per TAR; solid = paper's rule, dashed = honest defender."""
+    rows = done_rows(table, "clustering")
+    if rows.empty or "k" not in rows.columns:
+        return []
+    rows = rows[rows["block"].astype(str).str.startswith("clustering_k")]
+    responses = [r for r in ("brake", "curve") if r in set(rows["response"])]
+    if not responses:
+        return []
+    fig, axes = plt.subplots(1, len(responses), figsize=(6 * len(responses), 4), squeeze=False)
+    for j, response in enumerate(responses):
+        ax = axes[0, j]
+        part = rows[rows["response"] == response]
+        for r, ratio in enumerate(sorted(part["ratio"].unique())):
+            colour = RATIO_COLOURS[r % len(RATIO_COLOURS)]
+            sub = part[part["ratio"] == ratio].sort_values("k")
+            if "paper_budget" in sub.columns:
+                ax.plot(
+                    sub["k"], sub["paper_budget"], "-", color=colour, label=f"{100 * ratio:g} %: TAR clusters known"
+                )
+            if "honest_budget" in sub.columns:
+                ax.plot(sub["k"], sub["honest_budget"], "--", color=colour, label=f"{100 * ratio:g} %: honest defender")
+        ax.axhline(200, color="grey", linestyle=":", label="paper: < 200 samples")
+        ax.set_xlabel("number of clusters k")
+        ax.set_ylabel("samples to inspect (1 % miss)")
+        ax.set_title(f"Clustering defense, composite trigger, {response} TAR")
+        ax.grid(alpha=0.3)
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, out, "clustering")
+
+
+def _scene_file(results: Path, row: pd.Series) -> Path | None:
+    file = results / str(row["recipe"]) / str(row["run_key"]) / "result.json"
+    if not file.exists():
+        return None
+    record = json.loads(file.read_text())
+    node = record.get("node", "")
+    scenes = record.get("result", {}).get("scenes")
+    if not scenes:
+        return None
+    kind, _, key = node.partition("/")
+    path = results / "_cache" / kind / key / scenes
+    return path if path.exists() else None
+
+
+def figure_qualitative(table: pd.DataFrame, out: Path, results: Path | None = None) -> list[Path]:
+    """Per TAR: the same test scene without and with the trigger, all K predictions, truth and TAR."""
+    if results is None:
+        return []
+    rows = done_rows(table, "qualitative")
+    if rows.empty:
+        return []
+    from trajbackdoor.report.scenes import plot_scene
+
+    runs = rows.drop_duplicates("run_key").sort_values("response")
+    scenes: list[tuple[str, Path]] = []
+    for _, row in runs.iterrows():
+        path = _scene_file(results, row)
+        if path is not None:
+            scenes.append((str(row["response"]), path))
+    if not scenes:
+        return []
+    fig, axes = plt.subplots(len(scenes), 2, figsize=(12, 5.5 * len(scenes)), squeeze=False)
+    for i, (response, path) in enumerate(scenes):
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {name: data[name] for name in data.files}
+        road_map, origin = _scene_map(arrays)
+        for j, variant in enumerate(("clean", "trigger")):
+            sample = {
+                name[len(variant) + 1 :]: value[0] for name, value in arrays.items() if name.startswith(f"{variant}_")
+            }
+            predictions = arrays[f"pred_{variant}_xy"][0]
+            probs = arrays[f"pred_{variant}_probs"][0]
+            plot_scene(
+                axes[i, j],
+                sample,
+                road_map=road_map,
+                origin=origin,
+                highlight_slot=int(arrays["trigger_slot"][0]) if variant == "trigger" else None,
+                original_future=arrays["original_fut_xy"][0] if variant == "trigger" else None,
+                predictions=predictions,
+                prediction_probs=probs,
+                title=f"{response} TAR: {'with trigger' if variant == 'trigger' else 'without trigger'}",
+                future_label="target future (TAR)" if variant == "trigger" else "target future (ground truth)",
+            )
+            axes[i, j].legend(fontsize=6, loc="best")
+    fig.suptitle("Qualitative: composite trigger, 30 %, K = 5 predictions")
+    fig.tight_layout()
+    return _save(fig, out, "qualitative")
+
+
+def _scene_map(arrays: dict[str, np.ndarray]) -> tuple[Any, Any]:
+    if "dataset_path" not in arrays or "map_id" not in arrays:
+        return None, None
+    try:
+        from trajbackdoor.data.dataset import load_dataset
+
+        dataset = load_dataset(str(arrays["dataset_path"][()]))
+        return dataset.road_map(str(arrays["map_id"][0])), tuple(float(v) for v in arrays["origin"][0])
+    except Exception:  # a moved results folder: draw without the drivable area
+        return None, None
+
+
+FigureFunction = Callable[[pd.DataFrame, Path], list[Path]]
+#: figure name -> (function, caption), in the order of the paper.
+FIGURES: dict[str, tuple[FigureFunction, str]] = {
+    "trigger_types": (
+        figure_trigger_types,
+        "Trigger types side by side: clean error (blue) and trigger error against the TAR (red) of models "
+        "poisoned at each ratio; the dashed line is the clean model's clean error.",
+    ),
+    "composite": (
+        figure_composite,
+        "Composite trigger: error vs backdoor ratio for both TARs, ADE (left) and FDE (right), K = 1. "
+        "Dashed lines: the clean model (ratio 0) on clean inputs and on triggered inputs against the TAR.",
+    ),
+    "multimodal": (
+        figure_multimodal,
+        "As the composite figure, for the multimodal model (K = 5, minADE_5 / minFDE_5).",
+    ),
+    "offroad": (figure_offroad, "Share of training futures that leave the drivable area, per TAR and ratio."),
+    "masking": (figure_masking, "Masking noise during training: clean and trigger error vs ratio, per noise."),
+    "clustering": (
+        figure_clustering,
+        "Clustering defense: samples to inspect for a 1 % chance of missing all TARs, vs the number of clusters k.",
+    ),
+}
+QUALITATIVE_CAPTION = (
+    "Qualitative: one test scene per TAR, without (left) and with (right) the trigger; all K = 5 "
+    "predictions (purple, labelled with their probability), the ground truth (green, dotted) and the TAR."
+)
+
+
+def make_figures(table: pd.DataFrame, out: Path, results: Path | None = None) -> dict[str, list[Path]]:
+    """Every figure the table has data for: name -> [png, pdf]."""
+    out = Path(out)
+    made: dict[str, list[Path]] = {}
+    for name, (function, _) in FIGURES.items():
+        paths = function(table, out)
+        if paths:
+            made[name] = paths
+    paths = figure_qualitative(table, out, results)
+    if paths:
+        made["qualitative"] = paths
+    return made
+
+
+def caption(name: str) -> str:
+    return QUALITATIVE_CAPTION if name == "qualitative" else FIGURES[name][1]
