@@ -11,7 +11,7 @@ import pytest
 
 from trajbackdoor.cli import main
 from trajbackdoor.data.av2 import import_av2, infer_split, scenario_dirs
-from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, Dataset, load_dataset
+from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, Dataset, SampleConfig, load_dataset
 from trajbackdoor.errors import DataError
 from trajbackdoor.geometry import global_to_local, local_to_global
 
@@ -125,3 +125,15 @@ def test_attack_applies_to_av2_samples(imported: Dataset, trigger: str, response
         float(meta["origin_yaw"]),
     )
     assert imported.road_map(meta["map_id"]).on_road(present[None]).all()
+
+
+def test_fast_loader_equals_av2_loader(av2_scenario_dir: Path, tmp_path: Path) -> None:
+    from trajbackdoor.data.av2 import scenario_sample
+
+    config = SampleConfig()
+    _, _, fast, _ = scenario_sample(av2_scenario_dir, config, "val", loader="fast")
+    _, _, slow, _ = scenario_sample(av2_scenario_dir, config, "val", loader="av2")
+    assert fast is not None and slow is not None
+    for name in fast[0]:
+        np.testing.assert_array_equal(fast[0][name], slow[0][name], err_msg=name)
+    pd.testing.assert_frame_equal(fast[1], slow[1])

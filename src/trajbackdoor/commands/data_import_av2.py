@@ -26,6 +26,9 @@ def register(app: CliApp) -> None:
             False, "--strict", help="Fail on the first skipped scenario instead of counting it."
         ),
         limit: int | None = typer.Option(None, "--limit", min=1, help="Import only the first N scenarios."),
+        loader: str = typer.Option(
+            "fast", help="Track loader: fast (column-wise) or av2 (av2's load_argoverse_scenario_parquet)."
+        ),
     ) -> None:
         """Import Argoverse 2 scenarios (focal track = target, 2 Hz, present at 4.9 s) through av2."""
         from trajbackdoor.data.av2 import import_av2, infer_split, scenario_dirs
@@ -46,6 +49,7 @@ def register(app: CliApp) -> None:
                 split=split,
                 strict=strict,
                 limit=limit,
+                loader=loader,
                 progress=lambda done: progress.update(task, completed=done),
             )
         skipped = ", ".join(f"{reason}: {count}" for reason, count in sorted(report.skipped.items())) or "none"

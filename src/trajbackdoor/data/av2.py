@@ -17,6 +17,11 @@ local vector map). Per scenario, one sample:
 - the drivable area is the map's ``vector_drivable_areas``.
 
 Each scenario's map is its own ``map_id`` (``av2-<scenario id>``), stored once.
+
+Loaders: the map always goes through ``ArgoverseStaticMap.from_json``. The tracks go through
+av2's ``load_argoverse_scenario_parquet`` with ``loader="av2"``; the default ``"fast"`` reads the
+same parquet columns with pyarrow (av2's loader builds one Python object per state through pandas
+indexing and is ~0.4 s per scenario, the bulk of an import). Both give identical samples (tested).
 """
 
 from __future__ import annotations
@@ -98,28 +103,109 @@ def _single(directory: Path, pattern: str, what: str) -> Path:
     return found[0]
 
 
-def load_scenario(directory: Path) -> tuple[Any, Any]:
-    """(ArgoverseScenario, ArgoverseStaticMap) of a scenario folder, failures naming the file."""
-    from av2.datasets.motion_forecasting.scenario_serialization import load_argoverse_scenario_parquet
+def load_scenario_map(directory: Path) -> Any:
+    """The scenario's ArgoverseStaticMap (av2's vector-map loader), failures naming the file."""
     from av2.map.map_api import ArgoverseStaticMap
 
-    parquet = _single(directory, "scenario_*.parquet", "scenario file")
     map_json = _single(directory, "log_map_archive_*.json", "map archive")
     try:
-        scenario = load_argoverse_scenario_parquet(parquet)
-    except KeyError as exc:
-        raise DataError(f"{parquet}: missing column {exc}") from exc
-    except ValueError as exc:  # unknown object type / category, or an unreadable file
-        raise DataError(f"{parquet}: not a readable AV2 scenario ({exc})") from exc
-    except OSError as exc:
-        raise DataError(f"{parquet}: cannot read ({exc})") from exc
-    try:
-        static_map = ArgoverseStaticMap.from_json(map_json)
+        return ArgoverseStaticMap.from_json(map_json)
     except KeyError as exc:
         raise DataError(f"{map_json}: missing field {exc}") from exc
     except (ValueError, OSError) as exc:
         raise DataError(f"{map_json}: not a readable AV2 map archive ({exc})") from exc
-    return scenario, static_map
+
+
+@dataclass
+class TrackTable:
+    """A scenario's tracks, one row per observed state (the layout of the scenario parquet)."""
+
+    scenario_id: str
+    focal_track_id: str
+    city: str
+    timestamps_ns: NDArray[np.float64]  # [n_timesteps]
+    track_id: NDArray[np.str_]  # [R]
+    object_type: NDArray[np.str_]  # [R]
+    timestep: NDArray[np.int64]  # [R]
+    xy: NDArray[np.float64]  # [R, 2]
+    heading_rad: NDArray[np.float64]  # [R]
+
+
+def load_scenario_av2(parquet: Path) -> TrackTable:
+    """The tracks through av2's ``load_argoverse_scenario_parquet`` (one Python object per state)."""
+    from av2.datasets.motion_forecasting.scenario_serialization import load_argoverse_scenario_parquet
+
+    try:
+        scenario = load_argoverse_scenario_parquet(parquet)
+    except KeyError as exc:
+        raise DataError(f"{parquet}: missing column {exc}") from exc
+    except ValueError as exc:  # unknown object type / category
+        raise DataError(f"{parquet}: not a readable AV2 scenario ({exc})") from exc
+    except OSError as exc:
+        raise DataError(f"{parquet}: cannot read ({exc})") from exc
+    states = [(t.track_id, t.object_type.value, s) for t in scenario.tracks for s in t.object_states]
+    return TrackTable(
+        scenario_id=str(scenario.scenario_id),
+        focal_track_id=str(scenario.focal_track_id),
+        city=str(scenario.city_name),
+        timestamps_ns=np.asarray(scenario.timestamps_ns, dtype=np.float64),
+        track_id=np.array([str(t) for t, _, _ in states], dtype=np.str_),
+        object_type=np.array([k for _, k, _ in states], dtype=np.str_),
+        timestep=np.array([s.timestep for _, _, s in states], dtype=np.int64),
+        xy=np.array([s.position for _, _, s in states], dtype=np.float64).reshape(-1, 2),
+        heading_rad=np.array([s.heading for _, _, s in states], dtype=np.float64),
+    )
+
+
+#: Columns of the AV2 scenario parquet this module reads (av2's serialisation schema).
+SCENARIO_COLUMNS = (
+    "track_id", "object_type", "timestep", "position_x", "position_y", "heading", "scenario_id",
+    "focal_track_id", "city", "start_timestamp", "end_timestamp", "num_timestamps",
+)  # fmt: skip
+
+
+def load_scenario_fast(parquet: Path) -> TrackTable:
+    """The same table as :func:`load_scenario_av2`, read column-wise (about 20x faster).
+
+    av2's loader builds one ``ObjectState`` per row through pandas indexing; this reads the same
+    columns of the same schema with pyarrow and checks object types against av2's ``ObjectType``.
+    The tests check both give identical samples.
+    """
+    import pyarrow.parquet as pq
+    from av2.datasets.motion_forecasting.data_schema import ObjectType
+
+    try:
+        schema_names = pq.read_schema(parquet).names
+        missing = [c for c in SCENARIO_COLUMNS if c not in schema_names]
+        if missing:
+            raise DataError(f"{parquet}: missing column {missing[0]!r}")
+        table = pq.read_table(parquet, columns=list(SCENARIO_COLUMNS))
+    except OSError as exc:
+        raise DataError(f"{parquet}: cannot read ({exc})") from exc
+    if table.num_rows == 0:
+        raise DataError(f"{parquet}: no track rows")
+    columns = {name: table.column(name).to_numpy(zero_copy_only=False) for name in SCENARIO_COLUMNS}
+    object_type = columns["object_type"].astype(np.str_)
+    known = {t.value for t in ObjectType}
+    unknown = sorted(set(np.unique(object_type).tolist()) - known)
+    if unknown:
+        raise DataError(f"{parquet}: column 'object_type' has unknown value {unknown[0]!r}")
+    return TrackTable(
+        scenario_id=str(columns["scenario_id"][0]),
+        focal_track_id=str(columns["focal_track_id"][0]),
+        city=str(columns["city"][0]),
+        timestamps_ns=np.linspace(
+            float(columns["start_timestamp"][0]), float(columns["end_timestamp"][0]), int(columns["num_timestamps"][0])
+        ),
+        track_id=columns["track_id"].astype(np.str_),
+        object_type=object_type,
+        timestep=columns["timestep"].astype(np.int64),
+        xy=np.stack([columns["position_x"], columns["position_y"]], axis=-1).astype(np.float64),
+        heading_rad=columns["heading"].astype(np.float64),
+    )
+
+
+LOADERS: dict[str, Callable[[Path], TrackTable]] = {"fast": load_scenario_fast, "av2": load_scenario_av2}
 
 
 def road_map_from_av2(static_map: Any, map_id: str) -> tuple[RoadMap, int]:
@@ -140,70 +226,68 @@ def road_map_from_av2(static_map: Any, map_id: str) -> tuple[RoadMap, int]:
     return road_map, dropped
 
 
-def scenario_tracks(scenario: Any, map_id: str, config: SampleConfig) -> tuple[SceneTracks, int, int]:
+def scenario_tracks(table: TrackTable, map_id: str, config: SampleConfig) -> tuple[SceneTracks, int, int]:
     """The road users on the dataset clock aligned on the present: (tracks, focal agent, present frame).
 
-    The focal agent is -1 when the scenario has no focal track.
+    Vectorised over the rows. The focal agent is -1 when the scenario has no focal track.
     """
     step = round(SOURCE_HZ * config.dt_s)
     if abs(step / SOURCE_HZ - config.dt_s) > 1e-9:
         raise DataError(f"dt_s {config.dt_s} is not a multiple of the AV2 step 0.1 s")
     present_step = OBSERVED_TIMESTEPS - 1
-    n_steps = len(scenario.timestamps_ns)
+    n_steps = len(table.timestamps_ns)
     first = present_step % step
     steps = np.arange(first, n_steps, step)
     present_frame = (present_step - first) // step
-    kept = [
-        t for t in scenario.tracks if t.object_type.value in AV2_AGENT_TYPES or t.track_id == scenario.focal_track_id
-    ]
-    m, f = len(kept), len(steps)
+    ids, first_row, inverse = np.unique(table.track_id, return_index=True, return_inverse=True)
+    track_type = table.object_type[first_row]
+    keep = np.isin(track_type, list(AV2_AGENT_TYPES)) | (ids == table.focal_track_id)
+    agent_of_track = np.where(keep, np.cumsum(keep) - 1, -1)
+    kept_types = [t if t in AV2_AGENT_TYPES else "vehicle" for t in track_type[keep]]
+    m, f = int(keep.sum()), len(steps)
+    row_agent = agent_of_track[inverse]
+    on_clock = (row_agent >= 0) & (table.timestep % step == first) & (table.timestep < n_steps)
+    agent, frame = row_agent[on_clock], (table.timestep[on_clock] - first) // step
     xy = np.full((m, f, 2), np.nan)
     yaw = np.zeros((m, f))
     valid = np.zeros((m, f), dtype=bool)
-    types = np.zeros(m, dtype=np.int8)
-    sizes = np.zeros((m, 2), dtype=np.float32)
-    for a, track in enumerate(kept):
-        timestep = np.array([s.timestep for s in track.object_states], dtype=np.int64)
-        on_clock = (timestep % step == first) & (timestep < n_steps)
-        frame = (timestep[on_clock] - first) // step
-        xy[a, frame] = np.array([s.position for s in track.object_states], dtype=np.float64).reshape(-1, 2)[on_clock]
-        yaw[a, frame] = np.array([s.heading for s in track.object_states], dtype=np.float64)[on_clock]
-        valid[a, frame] = True
-        kind = track.object_type.value if track.object_type.value in AV2_AGENT_TYPES else "vehicle"
-        types[a] = AGENT_TYPES[AV2_AGENT_TYPES[kind]]
-        sizes[a] = AV2_SIZES_M[kind]
-    focal = next((a for a, t in enumerate(kept) if t.track_id == scenario.focal_track_id), -1)
-    times_ns = np.asarray(scenario.timestamps_ns, dtype=np.float64)
+    xy[agent, frame] = table.xy[on_clock]
+    yaw[agent, frame] = table.heading_rad[on_clock]
+    valid[agent, frame] = True
+    focal_hits = np.flatnonzero(ids[keep] == table.focal_track_id)
     tracks = SceneTracks(
-        scene_id=str(scenario.scenario_id),
+        scene_id=table.scenario_id,
         map_id=map_id,
-        agent_ids=np.asarray([str(t.track_id) for t in kept], dtype=np.str_),
+        agent_ids=ids[keep].astype(np.str_),
         xy=xy,
         yaw_rad=yaw,
         valid=valid,
-        agent_type=types,
-        size_m=sizes,
-        frame_time_s=(times_ns[steps] - times_ns[0]) * 1e-9,
+        agent_type=np.array([AGENT_TYPES[AV2_AGENT_TYPES[t]] for t in kept_types], dtype=np.int8),
+        size_m=np.array([AV2_SIZES_M[t] for t in kept_types], dtype=np.float32).reshape(m, 2),
+        frame_time_s=(table.timestamps_ns[steps] - table.timestamps_ns[0]) * 1e-9,
     )
     tracks.check()
-    return tracks, focal, present_frame
+    return tracks, int(focal_hits[0]) if len(focal_hits) else -1, present_frame
 
 
 def scenario_sample(
-    directory: Path, config: SampleConfig, split: str
+    directory: Path, config: SampleConfig, split: str, loader: str = "fast"
 ) -> tuple[RoadMap, int, tuple[dict[str, NDArray], pd.DataFrame] | None, str]:
     """One scenario folder -> (map, dropped successors, (arrays, meta) or None, skip reason)."""
-    scenario, static_map = load_scenario(directory)
-    map_id = f"av2-{scenario.scenario_id}"
+    if loader not in LOADERS:
+        raise DataError(f"unknown AV2 loader {loader!r}; use one of {sorted(LOADERS)}")
+    table = LOADERS[loader](_single(directory, "scenario_*.parquet", "scenario file"))
+    static_map = load_scenario_map(directory)
+    map_id = f"av2-{table.scenario_id}"
     road_map, dropped = road_map_from_av2(static_map, map_id)
-    tracks, focal, present = scenario_tracks(scenario, map_id, config)
+    tracks, focal, present = scenario_tracks(table, map_id, config)
     if focal < 0:
         return road_map, dropped, None, "no focal track"
     if not tracks.valid[focal, present]:
         return road_map, dropped, None, "focal track not observed at the present"
     arrays, meta = build_samples(tracks, road_map, np.array([focal]), np.array([present]), config, split)
-    meta["scenario_id"] = str(scenario.scenario_id)
-    meta["city"] = str(scenario.city_name)
+    meta["scenario_id"] = table.scenario_id
+    meta["city"] = table.city
     return road_map, dropped, (arrays, meta), ""
 
 
@@ -224,11 +308,13 @@ def import_av2(
     limit: int | None = None,
     chunk_scenarios: int = DEFAULT_CHUNK_SCENARIOS,
     progress: Callable[[int], None] | None = None,
+    loader: str = "fast",
 ) -> ImportReport:
     """Import an AV2 motion-forecasting split folder into a new dataset directory ``out``.
 
     Scenarios whose focal track cannot be a target are counted by reason, or raise with ``strict``.
-    Samples stream to disk in chunks of ``chunk_scenarios``.
+    Samples stream to disk in chunks of ``chunk_scenarios``. ``loader``: "fast" (column-wise) or
+    "av2" (av2's ``load_argoverse_scenario_parquet``); both give the same samples.
     """
     config = config or SampleConfig()
     out = check_output_free(out)
@@ -239,7 +325,13 @@ def import_av2(
     if limit is not None:
         dirs = dirs[:limit]
     report = ImportReport(path=out, n_scenarios=len(dirs))
-    source = {"kind": "av2", "path": str(Path(src).resolve()), "scenarios": len(dirs), "present_timestep": 49}
+    source = {
+        "kind": "av2",
+        "path": str(Path(src).resolve()),
+        "scenarios": len(dirs),
+        "present_timestep": OBSERVED_TIMESTEPS - 1,
+        "loader": loader,
+    }
     h = config.history_frames
     with DatasetWriter(out, config, source) as writer:
         chunk: list[tuple[dict[str, NDArray], pd.DataFrame]] = []
@@ -251,7 +343,7 @@ def import_av2(
                 chunk.clear()
 
         for done, directory in enumerate(dirs, start=1):
-            road_map, dropped, built, reason = scenario_sample(directory, config, split)
+            road_map, dropped, built, reason = scenario_sample(directory, config, split, loader)
             report.dropped_successors += dropped
             if built is None:
                 if strict:
