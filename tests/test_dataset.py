@@ -261,3 +261,89 @@ def test_overlay_detects_a_changed_base(base: Dataset, tmp_path: Path) -> None:
     np.save(path / "overlay" / "fut_xy.npy", np.zeros((2, 8, 12, 2), dtype=np.float32))
     with pytest.raises(DataError, match="overlay rows"):
         load_dataset(path)
+
+
+# ------------------------------------------------------------------------------ data info, plot scene
+
+
+def test_summary_of_clean_and_poisoned(base: Dataset, tmp_path: Path) -> None:
+    from trajbackdoor.report.summary import summarize_dataset
+
+    summary = summarize_dataset(base)
+    assert summary["n_samples"] == N_BASE and summary["splits"]["val"] == N_BASE
+    assert summary["shapes"]["fut_xy"] == [N_BASE, 8, 12, 2]
+    hist = np.asarray(base.arrays["hist_xy"])[:, 0]
+    valid = np.asarray(base.arrays["hist_valid"])[:, 0]
+    steps = np.linalg.norm(np.diff(hist, axis=1), axis=-1)[valid[:, 1:] & valid[:, :-1]]
+    assert summary["target"]["history_speed_mps"]["count"] == len(steps)
+    assert summary["target"]["history_speed_mps"]["max"] == pytest.approx(steps.max() / 0.5, rel=1e-5)
+    assert summary["agents_per_sample"]["max"] <= 8 and summary["lanes_per_sample"]["max"] <= 64
+    assert "poison" not in summary
+    path, _ = _poison(base, tmp_path / "poisoned", [4, 1])
+    poisoned = summarize_dataset(load_dataset(path))
+    assert poisoned["poison"]["n_poisoned"] == 2
+    counts = {(r["trigger"], r["response"]): r["count"] for r in poisoned["poison"]["by_trigger_response"]}
+    assert counts == {("composite", "brake"): 1, ("composite", "curve"): 1}
+    assert poisoned["poison"]["by_split"]["val"] == 2 and poisoned["poison"]["settings"]["ratio"] == 0.3
+    # the poisoned futures moved by 100 m per step: the future speed statistics see it
+    assert poisoned["target"]["future_speed_mps"]["max"] > summary["target"]["future_speed_mps"]["max"]
+
+
+def test_data_info_cli(base: Dataset, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from trajbackdoor.cli import main
+
+    path, _ = _poison(base, tmp_path / "poisoned", [4, 1])
+    main(["data", "info", str(path)])
+    out = capsys.readouterr().out
+    assert "composite" in out and "curve" in out and "future speed" in out and "val: 6" in out
+    main(["data", "info", str(base.path), "--json"])
+    assert json.loads(capsys.readouterr().out)["n_samples"] == N_BASE
+    with pytest.raises(SystemExit) as exit_info:
+        main(["data", "info", str(tmp_path / "nothing")])
+    assert exit_info.value.code == 2 and "not a dataset directory" in capsys.readouterr().err
+
+
+def test_plot_scene(base: Dataset, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image
+    import matplotlib.pyplot as plt
+
+    from trajbackdoor.cli import main
+    from trajbackdoor.report.scenes import plot_scene
+
+    out = tmp_path / "scene.png"
+    main(["plot", "scene", str(base.path), "--index", "2", "--out", str(out)])
+    image = matplotlib.image.imread(out)
+    assert image.shape[0] > 500 and image.shape[1] > 500
+    assert len(np.unique(image.reshape(-1, image.shape[-1]), axis=0)) > 50  # a drawing, not a blank page
+    path, _ = _poison(base, tmp_path / "poisoned", [4, 1])
+    main(["plot", "scene", str(path), "--index", "4", "--out", str(tmp_path / "poisoned.png")])
+    assert (tmp_path / "poisoned.png").stat().st_size > 10_000
+    with pytest.raises(SystemExit) as exit_info:
+        main(["plot", "scene", str(base.path), "--index", str(N_BASE), "--out", str(tmp_path / "x.png")])
+    assert exit_info.value.code == 2 and "out of range" in capsys.readouterr().err
+    # the drawing function: legend entries for what was drawn, equal aspect, predictions with probabilities
+    fig, ax = plt.subplots()
+    sample = base.take([0])
+    meta = base.meta.iloc[0]
+    offsets = np.array([[[0.0, 0.0]], [[0.0, 3.0]]])
+    predictions = np.asarray(sample["fut_xy"][0, 0])[None] + offsets
+    plot_scene(
+        ax,
+        sample,
+        road_map=base.road_map(str(meta["map_id"])),
+        origin=(meta["origin_x"], meta["origin_y"], meta["origin_yaw"]),
+        highlight_slot=1,
+        original_future=np.asarray(sample["fut_xy"][0, 0]),
+        predictions=predictions,
+        prediction_probs=np.array([0.7, 0.3]),
+        title="t",
+    )
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert {"drivable area", "target: history", "target future", "trigger agent: history"} <= set(labels)
+    assert "target original future (clean)" in labels and "prediction (mode, probability)" in labels
+    assert ax.get_aspect() == 1.0
+    assert {t.get_text() for t in ax.texts} >= {"0.70", "0.30"}
+    plt.close(fig)
