@@ -1,0 +1,58 @@
+"""``trajbackdoor defend NAME --data DIR [--run RUN] --out OUT``: run a data-side defense."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+
+from trajbackdoor.cli import CliApp
+from trajbackdoor.data.dataset import load_dataset
+from trajbackdoor.defenses.base import DefenseOutcome, defend_to_directory, parse_option_pairs
+
+console = Console()
+
+
+def register(app: CliApp) -> None:
+    @app.root.command("defend")
+    def defend(
+        name: Annotated[str, typer.Argument(help="defense name (see `trajbackdoor list defenses`)")],
+        data: Annotated[Path, typer.Option("--data", help="dataset directory (clean or poisoned)")],
+        out: Annotated[Path, typer.Option("--out", help="output folder (must not exist)")],
+        run: Annotated[
+            Path | None, typer.Option("--run", help="trained run directory, for defenses that need one")
+        ] = None,
+        split: Annotated[str, typer.Option("--split", help="split to examine: train, val or test")] = "train",
+        option: Annotated[
+            list[str] | None, typer.Option("--option", "-o", help="defense option NAME=VALUE (repeatable)")
+        ] = None,
+    ) -> None:
+        """Run a data-side defense; write report.json, samples.parquet, tables and figures to OUT."""
+        dataset = load_dataset(data)
+        outcome = defend_to_directory(
+            name, dataset, out, split=split, run_dir=run, options=parse_option_pairs(option or [])
+        )
+        print_outcome(outcome, console)
+        console.print(f"wrote {out}")
+
+
+def print_outcome(outcome: DefenseOutcome, console: Console) -> None:
+    """The report's summary and, for a poisoned dataset, its scores against the manifest."""
+    report = outcome.report
+    console.print(f"[bold]{report.defense}[/] on {report.split}: {len(report)} samples, {report.n_flagged} flagged")
+    for key, value in report.summary.items():
+        console.print(f"  {key}: {_fmt(value)}")
+    if outcome.evaluation is not None:
+        ev = outcome.evaluation
+        console.print(
+            f"  vs manifest: precision {_fmt(ev.precision)}  recall {_fmt(ev.recall)}  AUROC {_fmt(ev.auroc)}  "
+            f"inspected for 90 % recall {_fmt(ev.inspected_share_for_recall.get('0.9'))}"
+        )
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return "n/a" if value != value else f"{value:.4g}"
+    return "n/a" if value is None else str(value)

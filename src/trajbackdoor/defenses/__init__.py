@@ -1,0 +1,1 @@
+"""Defenses against trajectory backdoors: data-side (off-road, clustering) and training-side (masking noise)."""
