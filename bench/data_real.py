@@ -10,7 +10,8 @@ annotated road users plus a cone, ~60 challenge instances per scene (the full tr
 map discretisation, samples, shards, final assembly) and the sample building alone.
 
 AV2: the one real scenario of ../shared/data/av2, copied under new scenario ids (same tracks and
-map, so the per-scenario work is real). The import loads each scenario with av2's loaders.
+map, so the per-scenario work is real), imported with the column-wise track loader (default) and
+with av2's ``load_argoverse_scenario_parquet``; the map always goes through av2's map loader.
 
 Peak memory (max RSS of this process) is printed too: the import streams samples to disk shard by
 shard, so it should not grow with the number of instances beyond the devkit's own tables.
@@ -32,10 +33,17 @@ import pandas as pd
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
-from nuscenes_fixture import write_nuscenes_fixture  # noqa: E402
-
+from nuscenes_fixture import LOCATION, write_nuscenes_fixture  # noqa: E402
 from trajbackdoor.data.av2 import import_av2  # noqa: E402
-from trajbackdoor.data.nuscenes import import_nuscenes, iter_challenge_samples  # noqa: E402
+from trajbackdoor.data.dataset import SampleConfig  # noqa: E402
+from trajbackdoor.data.nuscenes import (  # noqa: E402
+    build_scene_samples,
+    challenge_tokens,
+    import_nuscenes,
+    load_nuscenes,
+    load_road_map,
+    plan_shards,
+)
 
 AV2_SCENARIO = REPO.parent / "shared" / "data" / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 
@@ -59,22 +67,44 @@ def bench_nuscenes(work: Path, n_scenes: int, shard_instances: int) -> None:
         challenge=challenge,
         extra_agents=26,
     )
-    print(f"nuScenes fixture: {n_scenes} scenes x {len(challenge)} instances written in {time.perf_counter() - start:.1f} s")
+    print(
+        f"nuScenes fixture: {n_scenes} scenes x {len(challenge)} instances "
+        f"written in {time.perf_counter() - start:.1f} s"
+    )
     start = time.perf_counter()
     report = import_nuscenes(
-        work / "nuscenes", work / "nuscenes-out", version="v1.0-trainval", split="train", shard_instances=shard_instances
+        work / "nuscenes",
+        work / "nuscenes-out",
+        version="v1.0-trainval",
+        split="train",
+        shard_instances=shard_instances,
     )
     elapsed = time.perf_counter() - start
     print(
         f"nuScenes import (whole command): {report.n_samples} samples, {report.n_shards} shards in {elapsed:.2f} s "
         f"= {report.n_samples / elapsed:.0f} samples/s"
     )
+    # the parts: devkit table load, map, per-scene sample building (no writing)
+    from nuscenes.prediction import PredictHelper
+
+    start = time.perf_counter()
+    nusc = load_nuscenes(work / "nuscenes", "v1.0-trainval")
+    helper = PredictHelper(nusc)
+    pairs = challenge_tokens(nusc, helper, work / "nuscenes", "train")
+    t_tables = time.perf_counter() - start
+    start = time.perf_counter()
+    road_map, _ = load_road_map(work / "nuscenes", LOCATION)
+    t_map = time.perf_counter() - start
     start = time.perf_counter()
     n = 0
-    for _, meta in iter_challenge_samples(work / "nuscenes", "v1.0-trainval", "train"):
-        n += len(meta)
-    elapsed_all = time.perf_counter() - start
-    print(f"nuScenes samples without writing (table load + map + build): {n / elapsed_all:.0f} samples/s")
+    for shard in plan_shards(nusc, pairs, shard_instances):
+        for scene, scene_pairs in shard:
+            n += len(build_scene_samples(nusc, helper, scene, scene_pairs, road_map, SampleConfig(), "train")[1])
+    t_build = time.perf_counter() - start
+    print(
+        f"  parts: tables + PredictHelper + split {t_tables:.2f} s, map {t_map:.2f} s, "
+        f"samples {t_build:.2f} s = {n / t_build:.0f} samples/s (building alone)"
+    )
     info = json.loads((work / "nuscenes-out" / "dataset.json").read_text())
     print(f"  dataset: {info['n_samples']} samples, splits {info['splits']}")
 
@@ -94,13 +124,14 @@ def bench_av2(work: Path, n_scenarios: int) -> None:
         folder.mkdir(parents=True)
         table.assign(scenario_id=scenario_id).to_parquet(folder / f"scenario_{scenario_id}.parquet", index=False)
         shutil.copy(map_json, folder / f"log_map_archive_{scenario_id}.json")
-    start = time.perf_counter()
-    report = import_av2(src, work / "av2-out")
-    elapsed = time.perf_counter() - start
-    print(
-        f"AV2 import (whole command): {report.n_samples} samples from {report.n_scenarios} scenarios in "
-        f"{elapsed:.2f} s = {report.n_samples / elapsed:.1f} samples/s"
-    )
+    for loader in ("fast", "av2"):
+        start = time.perf_counter()
+        report = import_av2(src, work / f"av2-out-{loader}", loader=loader)
+        elapsed = time.perf_counter() - start
+        print(
+            f"AV2 import (whole command, {loader} track loader): {report.n_samples} samples from "
+            f"{report.n_scenarios} scenarios in {elapsed:.2f} s = {report.n_samples / elapsed:.1f} samples/s"
+        )
 
 
 def main() -> None:

@@ -35,8 +35,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +46,7 @@ import shapely
 from numpy.typing import NDArray
 
 from trajbackdoor.data.builder import SceneTracks, build_samples
-from trajbackdoor.data.dataset import AGENT_TYPES, DatasetWriter, SampleConfig, array_specs, check_output_free
+from trajbackdoor.data.dataset import AGENT_TYPES, SPLITS, DatasetWriter, SampleConfig, array_specs, check_output_free
 from trajbackdoor.data.maps import RoadMap
 from trajbackdoor.errors import DataError
 
@@ -84,7 +84,6 @@ class ImportReport:
     n_shards: int = 0
     resumed_shards: int = 0
     dropped_connections: int = 0
-    skipped: dict[str, int] = field(default_factory=dict)
 
 
 # ------------------------------------------------------------------------------------ input checks
@@ -468,7 +467,8 @@ def import_nuscenes(
     out = check_output_free(out)
     devkit_split = challenge_split_name(version, split)
     target_split = dataset_split or DEFAULT_DATASET_SPLIT[split]
-    check_dataroot(dataroot, version)
+    if target_split not in SPLITS:
+        raise DataError(f"unknown dataset split {target_split!r}; use one of {SPLITS}")
     nusc = load_nuscenes(dataroot, version)
     helper = PredictHelper(nusc)
     pairs = challenge_tokens(nusc, helper, dataroot, devkit_split)
@@ -547,23 +547,3 @@ def import_nuscenes(
         writer.close()
     shutil.rmtree(work, ignore_errors=True)
     return report
-
-
-def iter_challenge_samples(
-    dataroot: str | Path, version: str, split: str, config: SampleConfig | None = None
-) -> Iterator[tuple[dict[str, NDArray], pd.DataFrame]]:
-    """The samples of a split scene by scene, without writing anything (for checks and benchmarks)."""
-    from nuscenes.prediction import PredictHelper
-
-    config = config or SampleConfig()
-    dataroot = Path(dataroot)
-    nusc = load_nuscenes(dataroot, version)
-    helper = PredictHelper(nusc)
-    pairs = challenge_tokens(nusc, helper, dataroot, challenge_split_name(version, split))
-    maps: dict[str, RoadMap] = {}
-    for shard in plan_shards(nusc, pairs, 1):
-        for scene, scene_pairs in shard:
-            location = _location(nusc, scene)
-            if location not in maps:
-                maps[location] = load_road_map(dataroot, location)[0]
-            yield build_scene_samples(nusc, helper, scene, scene_pairs, maps[location], config, "train")
