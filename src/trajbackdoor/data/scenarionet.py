@@ -390,9 +390,12 @@ def build_road_map(
         else shapely.buffer(shapely.LineString(lane.polyline_xy), FALLBACK_LANE_HALF_WIDTH_M)
         for lane in usable
     ]
+    pieces = np.asarray([p for p in polygons if not p.is_empty], dtype=object)
     if outline is not None and not outline.is_empty:
-        polygons.append(outline)
-    area = shapely.union_all([p for p in polygons if not p.is_empty]) if polygons else shapely.Polygon()
+        # lanes inside the outline add nothing; leaving them out makes the union several times faster
+        shapely.prepare(outline)
+        pieces = np.concatenate([[outline], pieces[~shapely.contains(outline, pieces)]]) if len(pieces) else [outline]
+    area = shapely.union_all(pieces) if len(pieces) else shapely.Polygon()
     road_map = RoadMap.from_lanes(
         map_id,
         [lane.polyline_xy for lane in usable],
