@@ -394,7 +394,8 @@ def build_road_map(
     if outline is not None and not outline.is_empty:
         # lanes inside the outline add nothing; leaving them out makes the union several times faster
         shapely.prepare(outline)
-        pieces = np.concatenate([[outline], pieces[~shapely.contains(outline, pieces)]]) if len(pieces) else [outline]
+        outside = pieces[~shapely.contains(outline, pieces)] if len(pieces) else pieces
+        pieces = np.concatenate([np.asarray([outline], dtype=object), outside])
     area = shapely.union_all(pieces) if len(pieces) else shapely.Polygon()
     road_map = RoadMap.from_lanes(
         map_id,
