@@ -160,6 +160,25 @@ def _array(value: Any, where: str, path: Path, ndim: int, last: int | None = Non
     return array
 
 
+def _per_step(values: NDArray[np.float64], n_steps: int) -> NDArray[np.float64]:
+    """A per-step size array of ``n_steps`` (a single value repeated; missing steps NaN)."""
+    if len(values) == 1:
+        return np.full(n_steps, values[0])
+    out = np.full(n_steps, np.nan)
+    out[: min(len(values), n_steps)] = values[:n_steps]
+    return out
+
+
+def _median_over_valid(values: list[NDArray[np.float64]], valid: list[NDArray[np.bool_]]) -> NDArray[np.float64]:
+    """Per-track median over the valid, finite steps (boxes of nuScenes vary a little in time); 0 where none."""
+    stacked = np.where(np.stack(valid), np.stack(values), np.nan)
+    has = np.isfinite(stacked).any(axis=1)
+    out = np.zeros(len(stacked))
+    if has.any():
+        out[has] = np.nanmedian(stacked[has], axis=1)
+    return out
+
+
 def scene_id_of(scenario_id: str, dataset_name: str) -> str:
     """The scene a scenario belongs to: nuScenes prediction scenarios are ``<scene>_<instance>_<sample>``."""
     if dataset_name.lower().startswith("nuscenes"):
@@ -234,10 +253,8 @@ def parse_scenario(
         positions.append(np.where(valid[:, None], position[:, :2], 0.0))
         headings.append(np.where(valid, heading, 0.0))
         valids.append(valid)
-        size_ok = valid[: len(length)] & np.isfinite(length[: len(valid)]) if len(length) else np.zeros(0, bool)
-        lengths.append(float(np.median(length[: len(valid)][size_ok])) if size_ok.any() else 0.0)
-        size_ok = valid[: len(width)] & np.isfinite(width[: len(valid)]) if len(width) else np.zeros(0, bool)
-        widths.append(float(np.median(width[: len(valid)][size_ok])) if size_ok.any() else 0.0)
+        lengths.append(_per_step(length, n_steps))
+        widths.append(_per_step(width, n_steps))
         kind = SCENARIONET_AGENT_TYPES.get(str(_field(track, "type", where, path)), "other")
         types.append(AGENT_TYPES[kind])
     assert n_steps is not None
@@ -266,7 +283,9 @@ def parse_scenario(
         yaw_rad=np.stack(headings)[:, raw_index],
         valid=np.stack(valids)[:, raw_index],
         agent_type=np.asarray(types, dtype=np.int8),
-        size_m=np.stack([lengths, widths], axis=-1).astype(np.float32),
+        size_m=np.stack([_median_over_valid(lengths, valids), _median_over_valid(widths, valids)], axis=-1).astype(
+            np.float32
+        ),
         frame_time_s=time_s,
     )
     target_ids = [str(t) for t in tracks_to_predict]
@@ -515,6 +534,10 @@ def _scenario_samples(
     index_of = {agent_id: i for i, agent_id in enumerate(tracks.agent_ids.tolist())}
     present = scenario.present_frame
     chosen: list[int] = []
+    if not scenario.target_ids:
+        if strict:
+            raise DataError(f"{scenario.path}: field 'metadata/tracks_to_predict' is empty (--strict)")
+        writer.count_skip("scenario has no track to predict")
     for target in scenario.target_ids:
         agent = index_of[target]
         reason = None
