@@ -137,3 +137,22 @@ def test_fast_loader_equals_av2_loader(av2_scenario_dir: Path, tmp_path: Path) -
     for name in fast[0]:
         np.testing.assert_array_equal(fast[0][name], slow[0][name], err_msg=name)
     pd.testing.assert_frame_equal(fast[1], slow[1])
+
+
+def test_worker_processes_give_the_same_dataset(av2_scenario_dir: Path, tmp_path: Path) -> None:
+    table = pd.read_parquet(next(av2_scenario_dir.glob("scenario_*.parquet")))
+    map_json = next(av2_scenario_dir.glob("log_map_archive_*.json"))
+    for i in range(3):  # the real scenario under new ids
+        scenario_id = f"copy-{i}"
+        folder = tmp_path / "train" / scenario_id
+        folder.mkdir(parents=True)
+        table.assign(scenario_id=scenario_id).to_parquet(folder / f"scenario_{scenario_id}.parquet", index=False)
+        shutil.copy(map_json, folder / f"log_map_archive_{scenario_id}.json")
+    import_av2(tmp_path / "train", tmp_path / "one", chunk_scenarios=2)
+    import_av2(tmp_path / "train", tmp_path / "two", jobs=2)
+    one, two = load_dataset(tmp_path / "one"), load_dataset(tmp_path / "two")
+    assert len(one) == 3 and one.meta["scene_id"].tolist() == ["copy-0", "copy-1", "copy-2"]
+    pd.testing.assert_frame_equal(one.meta, two.meta)
+    for name in one.arrays:
+        np.testing.assert_array_equal(np.asarray(one.arrays[name]), np.asarray(two.arrays[name]))
+    assert one.map_ids() == two.map_ids() == ["av2-copy-0", "av2-copy-1", "av2-copy-2"]

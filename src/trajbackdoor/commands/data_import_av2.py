@@ -29,6 +29,7 @@ def register(app: CliApp) -> None:
         loader: str = typer.Option(
             "fast", help="Track loader: fast (column-wise) or av2 (av2's load_argoverse_scenario_parquet)."
         ),
+        jobs: int = typer.Option(1, "--jobs", min=1, help="Worker processes loading scenarios."),
     ) -> None:
         """Import Argoverse 2 scenarios (focal track = target, 2 Hz, present at 4.9 s) through av2."""
         from trajbackdoor.data.av2 import import_av2, infer_split, scenario_dirs
@@ -50,6 +51,7 @@ def register(app: CliApp) -> None:
                 strict=strict,
                 limit=limit,
                 loader=loader,
+                jobs=jobs,
                 progress=lambda done: progress.update(task, completed=done),
             )
         skipped = ", ".join(f"{reason}: {count}" for reason, count in sorted(report.skipped.items())) or "none"

@@ -26,8 +26,10 @@ indexing and is ~0.4 s per scenario, the bulk of an import). Both give identical
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field, replace
+from itertools import repeat
 from pathlib import Path
 from typing import Any
 
@@ -291,6 +293,25 @@ def scenario_sample(
     return road_map, dropped, (arrays, meta), ""
 
 
+def _scenario_results(
+    dirs: Sequence[Path], config: SampleConfig, split: str, loader: str, jobs: int
+) -> Iterator[tuple[RoadMap, int, tuple[dict[str, NDArray], pd.DataFrame] | None, str]]:
+    """:func:`scenario_sample` of each folder, in order; in ``jobs`` worker processes when > 1."""
+    if jobs <= 1:
+        for directory in dirs:
+            yield scenario_sample(directory, config, split, loader)
+        return
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        yield from pool.map(_scenario_sample_for_pool, dirs, repeat(config), repeat(split), repeat(loader), chunksize=8)
+
+
+def _scenario_sample_for_pool(
+    directory: Path, config: SampleConfig, split: str, loader: str
+) -> tuple[RoadMap, int, tuple[dict[str, NDArray], pd.DataFrame] | None, str]:
+    road_map, dropped, built, reason = scenario_sample(directory, config, split, loader)
+    return replace(road_map, _cache={}), dropped, built, reason  # query caches stay in the worker
+
+
 def infer_split(src: Path) -> str:
     """The dataset split of an AV2 split folder from its name (train, val, test)."""
     name = Path(src).resolve().name
@@ -309,12 +330,14 @@ def import_av2(
     chunk_scenarios: int = DEFAULT_CHUNK_SCENARIOS,
     progress: Callable[[int], None] | None = None,
     loader: str = "fast",
+    jobs: int = 1,
 ) -> ImportReport:
     """Import an AV2 motion-forecasting split folder into a new dataset directory ``out``.
 
     Scenarios whose focal track cannot be a target are counted by reason, or raise with ``strict``.
     Samples stream to disk in chunks of ``chunk_scenarios``. ``loader``: "fast" (column-wise) or
-    "av2" (av2's ``load_argoverse_scenario_parquet``); both give the same samples.
+    "av2" (av2's ``load_argoverse_scenario_parquet``); both give the same samples. ``jobs`` > 1
+    loads and builds scenarios in that many worker processes (the output is the same, in order).
     """
     config = config or SampleConfig()
     out = check_output_free(out)
@@ -342,8 +365,10 @@ def import_av2(
                 writer.add(arrays, pd.concat([c[1] for c in chunk], ignore_index=True))
                 chunk.clear()
 
-        for done, directory in enumerate(dirs, start=1):
-            road_map, dropped, built, reason = scenario_sample(directory, config, split, loader)
+        results = _scenario_results(dirs, config, split, loader, jobs)
+        for done, (directory, (road_map, dropped, built, reason)) in enumerate(
+            zip(dirs, results, strict=True), start=1
+        ):
             report.dropped_successors += dropped
             if built is None:
                 if strict:
