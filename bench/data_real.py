@@ -124,12 +124,12 @@ def bench_av2(work: Path, n_scenarios: int) -> None:
         folder.mkdir(parents=True)
         table.assign(scenario_id=scenario_id).to_parquet(folder / f"scenario_{scenario_id}.parquet", index=False)
         shutil.copy(map_json, folder / f"log_map_archive_{scenario_id}.json")
-    for loader in ("fast", "av2"):
+    for loader, jobs in (("fast", 1), ("av2", 1), ("fast", 2)):
         start = time.perf_counter()
-        report = import_av2(src, work / f"av2-out-{loader}", loader=loader)
+        report = import_av2(src, work / f"av2-out-{loader}-{jobs}", loader=loader, jobs=jobs)
         elapsed = time.perf_counter() - start
         print(
-            f"AV2 import (whole command, {loader} track loader): {report.n_samples} samples from "
+            f"AV2 import (whole command, {loader} track loader, {jobs} process(es)): {report.n_samples} samples from "
             f"{report.n_scenarios} scenarios in {elapsed:.2f} s = {report.n_samples / elapsed:.1f} samples/s"
         )
 
