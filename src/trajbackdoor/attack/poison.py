@@ -1,0 +1,466 @@
+"""Poisoning: choose samples, apply trigger + TAR, check plausibility, write a sparse overlay + manifest.
+
+:func:`poison_dataset` poisons exactly ``round(ratio * N_split)`` samples of a split, chosen with
+the seed among those where the trigger can be placed plausibly: the split is shuffled with the
+seed and walked in that order; a sample whose trigger fails every attempt (or whose TAR is not
+approximately drivable) is skipped, counted by reason, and the next one is taken. Each sample's
+random numbers are drawn once per dataset row from the seed, so the outcome of a sample does not
+depend on the others and the result is byte-identical for the same inputs and seed. Nothing is
+written until every check has passed; the clean dataset is never written to.
+
+:func:`make_triggered` applies the same functions in memory to given rows (e.g. the test split)
+for evaluation: samples where the trigger can't be placed are skipped and counted, not replaced.
+
+Manifest columns: ``sample_id, row, split, trigger, response, mode, trigger_slot, replaced_agent``
+(the inserted vehicle took the slot of the farthest neighbour), ``v0_mps`` (the trigger vehicle's
+initial speed), ``placement_distance_m`` (see each trigger), ``placed_on_lane`` (lane graph, else
+the fallback path), ``attempt``, ``target_v0_mps`` (the TAR's v0), ``seed``, the per-sample values
+of the trigger (e.g. ``mimicked_slot``) and response (e.g. ``curve_radius_m``), and every scalar
+parameter as ``trigger_<name>`` / ``response_<name>``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from trajbackdoor.attack.dad import EXTRAS_KEY, mine_dad_profile
+from trajbackdoor.attack.plausibility import REASONS, Limits, check_response, check_trigger
+from trajbackdoor.attack.responses import Response, make_response
+from trajbackdoor.attack.triggers import (
+    AGENT_ARRAYS,
+    N_DRAWS,
+    TRIGGER_VEHICLE_SIZE_M,
+    VEHICLE,
+    DadTrigger,
+    SampleBatch,
+    Trigger,
+    choose_insert_slot,
+    make_trigger,
+    target_speed_mps,
+)
+from trajbackdoor.data.dataset import Dataset, check_output_free, load_dataset, write_overlay
+from trajbackdoor.errors import AttackError, ConfigError
+
+DEFAULT_MAX_ATTEMPTS = 3
+DEFAULT_CHUNK = 8192
+Progress = Callable[[int, int], None]
+
+
+@dataclass
+class AttackOutcome:
+    """Trigger + TAR applied to ``rows`` (in that order)."""
+
+    rows: NDArray[np.int64]
+    ok: NDArray[np.bool_]
+    reason: NDArray[np.object_]  # first reason of the last attempt, "" where ok
+    arrays: dict[str, NDArray]  # the agent arrays of rows[ok], trigger and TAR written
+    table: pd.DataFrame  # manifest rows of rows[ok]
+
+
+@dataclass
+class TriggeredSet:
+    """Triggered copies of dataset rows, in memory, for evaluation."""
+
+    arrays: dict[str, NDArray]  # every dataset array of the kept rows; fut_xy[:, 0] = the TAR
+    original_fut_xy: NDArray[np.float32]  # [N, T, 2] the target's true future
+    indices: NDArray[np.int64]  # dataset rows kept, in the order given
+    manifest: pd.DataFrame
+    skipped: dict[str, int]
+
+
+# ------------------------------------------------------------------------------------ core
+
+
+def sample_draws(n_rows: int, seed: int, max_attempts: int) -> NDArray[np.float64]:
+    """Uniform draws ``[attempt, row, N_DRAWS]``: one stream per dataset row, independent of selection."""
+    return np.random.default_rng([seed, 0]).random((max_attempts, n_rows, N_DRAWS))
+
+
+def _attack_batch(
+    batch: SampleBatch,
+    trigger: Trigger,
+    response: Response,
+    draws: NDArray[np.float64],
+    limits: Limits,
+) -> tuple[NDArray[np.object_], dict[str, NDArray], dict[str, NDArray]]:
+    """Reasons (``""`` = poisoned), the new agent arrays, and per-sample manifest values."""
+    config = batch.config
+    h, dt = config.history_frames, config.dt_s
+    arrays = batch.arrays
+    n = len(batch)
+    reason = np.full(n, "", dtype=object)
+    reason[~arrays["fut_valid"][:, 0].all(axis=1)] = "target_future_incomplete"
+    target_v0 = target_speed_mps(batch)
+    tar = response.apply(arrays["fut_xy"][:, 0], target_v0, dt)
+    tar_ok = check_response(tar.xy, arrays["hist_xy"][:, 0], arrays["hist_valid"][:, 0], dt, limits).ok
+    reason[(reason == "") & ~tar_ok] = "response_not_drivable"
+
+    s = config.history_frames + config.future_frames
+    xy = np.zeros((n, s, 2))
+    yaw = np.zeros((n, s))
+    valid = np.zeros((n, s), dtype=bool)
+    slot = np.full(n, -1, dtype=np.int64)
+    values: dict[str, NDArray] = {
+        "replaced_agent": np.zeros(n, dtype=bool),
+        "v0_mps": np.full(n, np.nan),
+        "placement_distance_m": np.full(n, np.nan),
+        "placed_on_lane": np.zeros(n, dtype=bool),
+        "attempt": np.full(n, -1, dtype=np.int64),
+    }
+    stored_size = arrays["agent_size"].astype(np.float64)
+    pending = np.flatnonzero(reason == "")
+    for attempt in range(draws.shape[0]):
+        if len(pending) == 0:
+            break
+        sub = batch.subset(pending)
+        placement = trigger.propose(sub, draws[attempt, pending])
+        insert_slot, full = choose_insert_slot(sub, placement.keep_slot)
+        chosen = np.where(placement.slot >= 0, placement.slot, insert_slot)
+        size = np.broadcast_to(np.asarray(TRIGGER_VEHICLE_SIZE_M), (len(pending), 2)).copy()
+        if getattr(trigger, "mode", "insert") == "modify":
+            own = stored_size[pending, chosen]
+            size = np.where((own > 0).all(axis=1, keepdims=True), own, size)
+        report = check_trigger(
+            placement.xy, placement.yaw_rad, placement.valid, size, chosen, sub.arrays, batch.road_map,
+            sub.origin_xy, sub.origin_yaw, dt, h, limits,
+        )  # fmt: skip
+        first = report.first_reason()
+        first[~placement.proposed] = "no_placement"
+        good = first == ""
+        reason[pending] = first
+        idx = pending[good]
+        xy[idx], yaw[idx], valid[idx] = placement.xy[good], placement.yaw_rad[good], placement.valid[good]
+        slot[idx] = chosen[good]
+        values["replaced_agent"][idx] = ((placement.slot < 0) & full)[good]
+        values["v0_mps"][idx] = placement.v0_mps[good]
+        values["placement_distance_m"][idx] = placement.placement_distance_m[good]
+        values["placed_on_lane"][idx] = placement.on_lane[good]
+        values["attempt"][idx] = attempt
+        for key, value in placement.params.items():
+            if key not in values:
+                values[key] = np.full(n, -1 if np.issubdtype(value.dtype, np.integer) else np.nan, dtype=value.dtype)
+            values[key][idx] = value[good]
+        pending = pending[~good]
+
+    ok = reason == ""
+    values["trigger_slot"] = slot
+    values["target_v0_mps"] = target_v0
+    for key, value in tar.params.items():
+        values[key] = np.asarray(value)
+    new = {name: np.array(arrays[name]) for name in AGENT_ARRAYS}
+    rows = np.flatnonzero(ok)
+    sl = slot[rows]
+    new["hist_xy"][rows, sl] = np.where(valid[rows, :h, None], xy[rows, :h], 0.0)
+    new["fut_xy"][rows, sl] = np.where(valid[rows, h:, None], xy[rows, h:], 0.0)
+    new["hist_yaw"][rows, sl] = np.where(valid[rows, :h], yaw[rows, :h], 0.0)
+    new["fut_yaw"][rows, sl] = np.where(valid[rows, h:], yaw[rows, h:], 0.0)
+    new["hist_valid"][rows, sl] = valid[rows, :h]
+    new["fut_valid"][rows, sl] = valid[rows, h:]
+    keep_size = np.asarray((stored_size[rows, sl] > 0).all(axis=1), dtype=bool)
+    keep_size &= getattr(trigger, "mode", "insert") == "modify"
+    new["agent_size"][rows, sl] = np.where(keep_size[:, None], stored_size[rows, sl], TRIGGER_VEHICLE_SIZE_M)
+    new["agent_type"][rows, sl] = VEHICLE
+    new["fut_xy"][rows, 0] = tar.xy[rows]
+    new["fut_yaw"][rows, 0] = tar.yaw_rad[rows]
+    return reason, new, values
+
+
+def attack_rows(
+    dataset: Dataset,
+    rows: NDArray[np.integer],
+    trigger: Trigger,
+    response: Response,
+    draws: NDArray[np.float64],
+    seed: int,
+    limits: Limits | None = None,
+) -> AttackOutcome:
+    """Apply ``trigger`` and ``response`` to dataset ``rows``, map by map, keeping the order of ``rows``."""
+    limits = limits or Limits()
+    rows_in: NDArray[np.int64] = np.asarray(rows, dtype=np.int64)
+    rows = rows_in
+    n = len(rows)
+    names = list(dict.fromkeys([*AGENT_ARRAYS, *trigger.reads]))
+    meta = dataset.meta
+    map_of = meta["map_id"].to_numpy()[rows]
+    reason = np.full(n, "", dtype=object)
+    specs = dataset.specs
+    out = {name: np.zeros((n, *specs[name][0]), dtype=specs[name][1]) for name in AGENT_ARRAYS}
+    values: dict[str, NDArray] = {}
+    origin = meta[["origin_x", "origin_y", "origin_yaw"]].to_numpy(dtype=np.float64)
+    for map_id in pd.unique(map_of):
+        pos = np.flatnonzero(map_of == map_id)
+        pos = pos[np.argsort(rows[pos], kind="stable")]  # memory-mapped reads in file order
+        group = rows[pos]
+        batch = SampleBatch(
+            arrays=dataset.take(group, names),
+            origin_xy=origin[group, :2],
+            origin_yaw=origin[group, 2],
+            road_map=dataset.road_map(str(map_id)),
+            config=dataset.config,
+        )
+        group_reason, group_arrays, group_values = _attack_batch(batch, trigger, response, draws[:, group], limits)
+        reason[pos] = group_reason
+        for name in AGENT_ARRAYS:
+            out[name][pos] = group_arrays[name]
+        for key, value in group_values.items():
+            if key not in values:
+                fill: Any = False if value.dtype == bool else (-1 if np.issubdtype(value.dtype, np.integer) else np.nan)
+                values[key] = np.full(n, fill, dtype=value.dtype)
+            values[key][pos] = value
+    ok = reason == ""
+    table = _manifest_table(dataset, rows[ok], trigger, response, seed, {k: v[ok] for k, v in values.items()})
+    return AttackOutcome(rows, ok, reason, {name: value[ok] for name, value in out.items()}, table)
+
+
+_LEADING = ["sample_id", "row", "split", "trigger", "response", "mode", "trigger_slot", "replaced_agent", "v0_mps",
+            "placement_distance_m", "placed_on_lane", "attempt", "target_v0_mps", "seed"]  # fmt: skip
+
+
+def _manifest_table(
+    dataset: Dataset, rows: NDArray[np.int64], trigger: Trigger, response: Response, seed: int,
+    values: Mapping[str, NDArray],
+) -> pd.DataFrame:  # fmt: skip
+    n = len(rows)
+    table: dict[str, Any] = {
+        "sample_id": dataset.meta["sample_id"].to_numpy()[rows].astype(str),
+        "row": rows.astype(np.int64),
+        "split": dataset.meta["split"].to_numpy()[rows].astype(str),
+        "trigger": np.full(n, trigger.name, dtype=object),
+        "response": np.full(n, response.name, dtype=object),
+        "mode": np.full(n, getattr(trigger, "mode", "insert"), dtype=object),
+        "seed": np.full(n, seed, dtype=np.int64),
+    }
+    for key, value in values.items():
+        table[key] = np.asarray(value)
+    for key, value in trigger.params().items():
+        if isinstance(value, bool | int | float | str):
+            table[f"trigger_{key}"] = np.full(n, value)
+    for key, value in response.params().items():
+        table[f"response_{key}"] = np.full(n, value)
+    frame = pd.DataFrame(table)
+    ordered = [c for c in _LEADING if c in frame.columns] + sorted(c for c in frame.columns if c not in _LEADING)
+    return frame[ordered]
+
+
+# ------------------------------------------------------------------------------------ checks
+
+
+def check_ratio(ratio: float) -> float:
+    if isinstance(ratio, bool) or not isinstance(ratio, int | float) or not np.isfinite(ratio) or not 0 <= ratio <= 1:
+        raise ConfigError(f"--ratio must be a number in [0, 1], got {ratio!r}")
+    return float(ratio)
+
+
+def check_seed(seed: int) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ConfigError(f"--seed must be an integer >= 0, got {seed!r}")
+    return int(seed)
+
+
+def check_maps(dataset: Dataset, rows: NDArray[np.integer], trigger: Trigger) -> None:
+    """Refuse maps without drivable area (plausibility needs it) or lanes (where the trigger needs them)."""
+    map_of = dataset.meta["map_id"].to_numpy()[np.asarray(rows, dtype=np.int64)]
+    for map_id in pd.unique(map_of):
+        road_map = dataset.road_map(str(map_id))
+        if not road_map.has_drivable_area:
+            raise AttackError(
+                f"{dataset.path}: map {map_id!r} has no drivable area; trigger {trigger.name!r} needs it to check "
+                "that the trigger stays on the road"
+            )
+        if trigger.needs_lanes and road_map.n_lanes == 0:
+            raise AttackError(
+                f"{dataset.path}: map {map_id!r} has no lanes; trigger {trigger.name!r} is placed along the lane"
+            )
+
+
+def resolve_dad(
+    trigger: Trigger, dataset: Dataset, seed: int, dad_profile: NDArray[np.floating] | None
+) -> tuple[Trigger, NDArray[np.float64] | None]:
+    """Give a DAD trigger its speed profile: explicit, its own, the dataset's extras, or mined (train split)."""
+    if not isinstance(trigger, DadTrigger):
+        return trigger, None
+    if dad_profile is not None:
+        trigger = trigger.with_profile(np.asarray(dad_profile))
+    elif trigger.speed_profile_mps is None:
+        if EXTRAS_KEY in dataset.extras:
+            trigger = trigger.with_profile(dataset.extras[EXTRAS_KEY])
+        else:
+            train = dataset.split_indices("train")
+            if len(train) == 0:
+                raise AttackError(f"{dataset.path}: no training samples to mine the DAD speed profile from")
+            trigger = trigger.with_profile(mine_dad_profile(dataset, train, seed).speed_profile_mps)
+    assert trigger.speed_profile_mps is not None
+    return trigger, np.asarray(trigger.speed_profile_mps, dtype=np.float64)
+
+
+def _open(dataset: Dataset | str | Path) -> Dataset:
+    return dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
+
+
+def _count(reasons: NDArray[np.object_]) -> dict[str, int]:
+    names, counts = np.unique(reasons[reasons != ""].astype(str), return_counts=True)
+    found = {str(k): int(v) for k, v in zip(names, counts, strict=True)}
+    return {k: found[k] for k in [*REASONS, *sorted(found)] if k in found}
+
+
+# ------------------------------------------------------------------------------------ API
+
+
+def poison_dataset(
+    dataset: Dataset | str | Path,
+    trigger: str | Trigger,
+    response: str | Response,
+    ratio: float,
+    seed: int,
+    out: str | Path,
+    split: str = "train",
+    trigger_params: Mapping[str, Any] | None = None,
+    response_params: Mapping[str, Any] | None = None,
+    *,
+    limits: Limits | None = None,
+    max_attempts: int = DEFAULT_MAX_ATTEMPTS,
+    chunk_size: int = DEFAULT_CHUNK,
+    progress: Progress | None = None,
+) -> Path:
+    """Poison ``round(ratio * N_split)`` samples of ``split`` and write the overlay at ``out``.
+
+    ``load_dataset(out)`` then shows the poisoned view, with ``.manifest`` (one row per poisoned
+    sample, sorted by row) and, for ``dad``, ``.extras["dad_speed_profile_mps"]``. Raises
+    :class:`ConfigError` / :class:`AttackError` before writing anything when the ratio, a name, a
+    parameter or the maps don't fit, or when fewer samples can be poisoned plausibly than asked.
+    """
+    ratio = check_ratio(ratio)
+    seed = check_seed(seed)
+    if max_attempts < 1:
+        raise ConfigError(f"max_attempts must be >= 1, got {max_attempts}")
+    built_trigger = make_trigger(trigger, trigger_params)
+    built_response = make_response(response, response_params)
+    out = check_output_free(out)
+    data = _open(dataset)
+    if data.base is not None:
+        raise AttackError(f"{data.path}: already a poisoned dataset; poison the clean one ({data.base.path})")
+    split_rows = data.split_indices(split)
+    n_requested = round(ratio * len(split_rows))
+    check_maps(data, split_rows, built_trigger)
+    built_trigger, profile = resolve_dad(built_trigger, data, seed, None)
+    draws = sample_draws(len(data), seed, max_attempts)
+    order = np.random.default_rng([seed, 1]).permutation(split_rows)
+    outcomes: list[AttackOutcome] = []
+    n_ok = processed = 0
+    while n_ok < n_requested and processed < len(order):
+        chunk = order[processed : processed + chunk_size]
+        outcome = attack_rows(data, chunk, built_trigger, built_response, draws, seed, limits)
+        outcomes.append(outcome)
+        n_ok += int(outcome.ok.sum())
+        processed += len(chunk)
+        if progress is not None:
+            progress(min(n_ok, n_requested), n_requested)
+    reasons = np.concatenate([o.reason for o in outcomes]) if outcomes else np.zeros(0, dtype=object)
+    if n_ok < n_requested:
+        raise AttackError(
+            f"{data.path}: only {n_ok} of {len(split_rows)} {split} samples can be poisoned plausibly with "
+            f"{built_trigger.name}/{built_response.name}, {n_requested} asked (ratio {ratio}); "
+            f"skipped: {_count(reasons)}"
+        )
+    ok_all = np.concatenate([o.ok for o in outcomes]) if outcomes else np.zeros(0, dtype=bool)
+    last = int(np.flatnonzero(ok_all)[n_requested - 1]) if n_requested else -1
+    skipped = _count(reasons[: last + 1])
+    table = pd.concat([o.table for o in outcomes], ignore_index=True) if outcomes else _manifest_table(
+        data, np.zeros(0, dtype=np.int64), built_trigger, built_response, seed, {}
+    )  # fmt: skip
+    arrays = {
+        name: np.concatenate([o.arrays[name] for o in outcomes])
+        if outcomes
+        else np.zeros((0, *data.specs[name][0]), dtype=data.specs[name][1])
+        for name in AGENT_ARRAYS
+    }
+    table = table.iloc[:n_requested]
+    arrays = {name: value[:n_requested] for name, value in arrays.items()}
+    by_row = np.argsort(table["row"].to_numpy(), kind="stable")
+    table = table.iloc[by_row].reset_index(drop=True)
+    arrays = {name: value[by_row] for name, value in arrays.items()}
+    info = {
+        "attack": {
+            "trigger": built_trigger.name,
+            "trigger_params": built_trigger.params(),
+            "response": built_response.name,
+            "response_params": built_response.params(),
+            "ratio": ratio,
+            "seed": seed,
+            "split": split,
+            "n_split": len(split_rows),
+            "n_requested": n_requested,
+            "n_poisoned": len(table),
+            "n_tried": last + 1,
+            "skipped": skipped,
+            "max_attempts": max_attempts,
+            "limits": asdict(limits or Limits()),
+        }
+    }
+    extras = {EXTRAS_KEY: profile} if profile is not None else None
+    return write_overlay(data, out, table["row"].to_numpy(), arrays, table, info, extras=extras)
+
+
+def make_triggered(
+    dataset: Dataset | str | Path,
+    indices: NDArray[np.integer],
+    trigger: str | Trigger,
+    response: str | Response,
+    seed: int,
+    dad_profile: NDArray[np.floating] | None = None,
+    trigger_params: Mapping[str, Any] | None = None,
+    response_params: Mapping[str, Any] | None = None,
+    *,
+    limits: Limits | None = None,
+    max_attempts: int = DEFAULT_MAX_ATTEMPTS,
+    chunk_size: int = DEFAULT_CHUNK,
+    progress: Progress | None = None,
+) -> TriggeredSet:
+    """Triggered copies of dataset rows ``indices`` (e.g. the test split), in memory.
+
+    Samples where the trigger can't be placed plausibly are skipped and counted in ``skipped``,
+    not replaced. For ``dad`` the profile is ``dad_profile``, else the dataset's stored one
+    (a poisoned dataset's extras), else mined from its training split with ``seed``.
+    """
+    seed = check_seed(seed)
+    built_trigger = make_trigger(trigger, trigger_params)
+    built_response = make_response(response, response_params)
+    data = _open(dataset)
+    indices = np.asarray(indices, dtype=np.int64)
+    if len(indices) and (indices.min() < 0 or indices.max() >= len(data)):
+        raise ConfigError(f"{data.path}: indices out of range for {len(data)} samples")
+    check_maps(data, indices, built_trigger)
+    built_trigger, _ = resolve_dad(built_trigger, data, seed, dad_profile)
+    draws = sample_draws(len(data), seed, max_attempts)
+    outcomes = []
+    for start in range(0, len(indices), chunk_size):
+        outcomes.append(
+            attack_rows(data, indices[start : start + chunk_size], built_trigger, built_response, draws, seed, limits)
+        )
+        if progress is not None:
+            progress(min(start + chunk_size, len(indices)), len(indices))
+    if not outcomes:
+        outcomes.append(attack_rows(data, indices, built_trigger, built_response, draws, seed, limits))
+    kept = np.concatenate([o.rows[o.ok] for o in outcomes])
+    order = np.argsort(kept, kind="stable")
+    arrays = {}
+    for name, value in data.take(kept[order]).items():  # read in file order, then put back
+        arrays[name] = np.empty_like(value)
+        arrays[name][order] = value
+    for name in AGENT_ARRAYS:
+        arrays[name] = np.concatenate([o.arrays[name] for o in outcomes])
+    original = np.asarray(data.arrays["fut_xy"][kept])[:, 0]
+    return TriggeredSet(
+        arrays=arrays,
+        original_fut_xy=original,
+        indices=kept,
+        manifest=pd.concat([o.table for o in outcomes], ignore_index=True),
+        skipped=_count(np.concatenate([o.reason for o in outcomes])),
+    )

@@ -1,0 +1,67 @@
+"""``trajbackdoor poison DATA``: write a poisoned overlay (trigger + TAR on a share of a split)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from trajbackdoor.cli import CliApp
+from trajbackdoor.errors import ConfigError
+
+
+def parse_params(pairs: list[str], option: str) -> dict[str, Any]:
+    """``KEY=VALUE`` pairs; values are read as JSON (numbers, lists, true/false) or else kept as text."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"{option} {pair!r}: expected KEY=VALUE")
+        try:
+            out[key] = json.loads(text)
+        except json.JSONDecodeError:
+            out[key] = text
+    return out
+
+
+def register(app: CliApp) -> None:
+    @app.root.command("poison")
+    def poison(
+        data: Path = typer.Argument(..., help="Clean dataset folder."),
+        trigger: str = typer.Option(..., "--trigger", help="Trigger name (see `trajbackdoor list triggers`)."),
+        response: str = typer.Option(..., "--response", help="TAR name (see `trajbackdoor list responses`)."),
+        ratio: float = typer.Option(..., "--ratio", help="Share of the split to poison, in [0, 1]."),
+        out: Path = typer.Option(..., "--out", help="New overlay folder (must not exist)."),
+        seed: int = typer.Option(0, "--seed", help="Seed of the selection and of the trigger noise."),
+        split: str = typer.Option("train", "--split", help="Split to poison."),
+        trigger_param: list[str] = typer.Option([], "--trigger-param", help="Trigger parameter KEY=VALUE."),
+        response_param: list[str] = typer.Option([], "--response-param", help="Response parameter KEY=VALUE."),
+    ) -> None:
+        """Poison round(ratio x N) samples of a split with a trigger and a TAR; the clean data is not touched."""
+        from trajbackdoor.attack.poison import poison_dataset
+        from trajbackdoor.data.dataset import load_dataset
+
+        console = Console(stderr=True)
+        trigger_params = parse_params(trigger_param, "--trigger-param")
+        response_params = parse_params(response_param, "--response-param")
+        columns = (TextColumn("poison"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+        with Progress(*columns, console=console, transient=True) as progress:
+            task = progress.add_task("poison", total=None)
+
+            def report(done: int, total: int) -> None:
+                progress.update(task, completed=done, total=total)
+
+            path = poison_dataset(
+                data, trigger, response, ratio, seed, out, split=split, trigger_params=trigger_params,
+                response_params=response_params, progress=report,
+            )  # fmt: skip
+        attack = load_dataset(path).info["attack"]
+        console.print(
+            f"wrote {path}: {attack['n_poisoned']} of {attack['n_split']} {split} samples poisoned with "
+            f"{attack['trigger']}/{attack['response']} (seed {attack['seed']}); "
+            f"skipped on the way: {attack['skipped'] or 'none'}"
+        )
