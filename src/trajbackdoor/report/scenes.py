@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pandas as pd
 import shapely
 from numpy.typing import NDArray
 
@@ -343,8 +344,9 @@ def plot_dataset_scene(
         hit = manifest[manifest["row"].to_numpy() == index]
         if len(hit):
             entry = hit.iloc[0]
-            if "trigger_slot" in entry and entry["trigger_slot"] is not None and int(entry["trigger_slot"]) >= 0:
-                highlight_slot = int(entry["trigger_slot"])
+            slot = entry.get("trigger_slot")
+            if slot is not None and pd.notna(slot) and int(slot) >= 0:  # -1 / NaN: no trigger agent
+                highlight_slot = int(slot)
             clean = dataset.clean.take([index], ["fut_xy", "fut_valid"])
             valid = clean["fut_valid"][0, 0]
             original_future = clean["fut_xy"][0, 0][valid]
