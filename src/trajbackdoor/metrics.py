@@ -175,16 +175,17 @@ def summarise(
     scored = ~np.isnan(ade[:, 0])
     suffix = _threshold_name(threshold_m)
     for k in ks:
-        out[f"minADE_{k}"] = _mean(_best_of_top_k(ade, probs, k)[scored])
-        out[f"minFDE_{k}"] = _mean(_best_of_top_k(fde, probs, k)[scored])
-        out[f"miss_rate_{suffix}_{k}"] = _mean((_best_of_top_k(worst, probs, k) >= threshold_m)[scored])
+        out[f"minADE_{k}"] = mean_skipping_nan(_best_of_top_k(ade, probs, k)[scored])
+        out[f"minFDE_{k}"] = mean_skipping_nan(_best_of_top_k(fde, probs, k)[scored])
+        out[f"miss_rate_{suffix}_{k}"] = mean_skipping_nan((_best_of_top_k(worst, probs, k) >= threshold_m)[scored])
         if on_road is not None:
-            out[f"offroad_rate_{k}"] = _mean(offroad_k(on_road, probs, k, valid)[scored])
+            out[f"offroad_rate_{k}"] = mean_skipping_nan(offroad_k(on_road, probs, k, valid)[scored])
     out["n_samples"] = float(scored.sum())
     return out
 
 
-def _mean(values: NDArray) -> float:
+def mean_skipping_nan(values: NDArray) -> float:
+    """Mean over the non-NaN entries (NaN when there are none)."""
     values = np.asarray(values, dtype=np.float64)
     values = values[~np.isnan(values)]
     return float(values.mean()) if len(values) else float("nan")

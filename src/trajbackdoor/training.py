@@ -263,9 +263,6 @@ class TrajectoryModule(L.LightningModule):
     def forward(self, batch: Batch) -> Prediction:
         return self.model(batch)
 
-    def transfer_batch_to_device(self, batch: Batch, device: torch.device, dataloader_idx: int) -> Batch:
-        return batch.to(device)
-
     def augment(self, batch: Batch) -> Batch:
         """Mirror and masking noise, from a generator seeded by (seed, global step): training batches only."""
         if not (self.config.mirror or self.noise):
@@ -341,6 +338,9 @@ class SplitData(L.LightningDataModule):
         self.train_indices = train_indices
         self.val_indices = val_indices
         self.config = config
+
+    def transfer_batch_to_device(self, batch: Batch, device: torch.device, dataloader_idx: int) -> Batch:
+        return batch.to(device)
 
     def _rank(self) -> tuple[int, int]:
         trainer = self.trainer
@@ -552,6 +552,19 @@ def train(config: TrainConfig, resume: bool = False, callbacks: Sequence[L.Callb
     return run_dir
 
 
+def resume_run(
+    run_dir: str | Path, overrides: Mapping[str, Any] | None = None, callbacks: Sequence[L.Callback] = ()
+) -> Path:
+    """Continue the run in ``run_dir`` from ``last.ckpt`` with its saved config.
+
+    ``overrides`` may change only :data:`RUNTIME_FIELDS` (e.g. ``epochs`` to train further);
+    a value of another field that differs from the saved one raises :class:`ConfigError`.
+    """
+    saved = read_config(run_dir)
+    requested = config_from_mapping({"data": saved.data, **dict(overrides or {}), "out": Path(run_dir)}, "resume")
+    return train(requested, resume=True, callbacks=callbacks)
+
+
 def _progress_bar(enabled: bool) -> list[L.Callback]:
     if not enabled:
         return []
@@ -716,5 +729,6 @@ __all__ = [
     "load_run",
     "predict",
     "read_config",
+    "resume_run",
     "train",
 ]

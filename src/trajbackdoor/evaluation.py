@@ -1,0 +1,136 @@
+"""Evaluate a trained run on a split: predictions, the metrics of :mod:`trajbackdoor.metrics`, files.
+
+``evaluate_run(run_dir, dataset, split)`` predicts the split's samples with the run's best weights
+and scores the target's most probable modes against its true future (``minADE_1``, ``minFDE_5``,
+``miss_rate_2m_5``, ``offroad_rate_5``, ...). Off-road is checked on the dataset's drivable areas
+in global coordinates (predictions are turned back with each sample's ``origin_*`` pose); samples
+on maps without a drivable area are left out of that one rate. The attack protocol of PAPER-SPEC
+section 6 builds on :func:`evaluate_predictions` with other references (the TAR future) and
+in-memory triggered copies of the split.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from trajbackdoor import metrics
+from trajbackdoor.data.dataset import Dataset, check_output_free, code_version, write_json
+from trajbackdoor.errors import DataError
+from trajbackdoor.geometry import local_to_global
+from trajbackdoor.training import load_run, predict
+
+METRICS_FILE = "metrics.json"
+PREDICTIONS_FILE = "predictions.npz"
+
+
+def on_road_mask(
+    dataset: Dataset, indices: NDArray[np.integer], xy_local: NDArray[np.floating], tolerance_m: float = 0.0
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Whether each predicted point ``xy_local [N, K, T, 2]`` of ``indices`` lies on the drivable area.
+
+    Returns ``(on_road [N, K, T], checked [N])``; ``checked`` is False for samples whose map has no
+    drivable area (their ``on_road`` is all True).
+    """
+    indices = np.asarray(indices, dtype=np.int64)
+    meta = dataset.meta
+    origin_xy = meta[["origin_x", "origin_y"]].to_numpy(dtype=np.float64)[indices]
+    origin_yaw = meta["origin_yaw"].to_numpy(dtype=np.float64)[indices]
+    xy_global = local_to_global(xy_local, origin_xy[:, None, None, :], origin_yaw[:, None, None])
+    on_road = np.ones(xy_global.shape[:-1], dtype=bool)
+    checked = np.zeros(len(indices), dtype=bool)
+    map_of = meta["map_id"].to_numpy()[indices]
+    for map_id in np.unique(map_of.astype(str)):
+        rows = np.flatnonzero(map_of == map_id)
+        road_map = dataset.road_map(map_id)
+        if not road_map.has_drivable_area:
+            continue
+        on_road[rows] = road_map.on_road(xy_global[rows], tolerance_m)
+        checked[rows] = True
+    return on_road, checked
+
+
+def evaluate_predictions(
+    xy: NDArray[np.floating],
+    probs: NDArray[np.floating],
+    gt_xy: NDArray[np.floating],
+    gt_valid: NDArray[np.bool_] | None,
+    ks: Sequence[int] = metrics.DEFAULT_KS,
+    on_road: NDArray[np.bool_] | None = None,
+    checked: NDArray[np.bool_] | None = None,
+) -> dict[str, float]:
+    """The metrics of :func:`trajbackdoor.metrics.summarise`, off-road rates over the ``checked`` samples."""
+    out = metrics.summarise(xy, probs, gt_xy, gt_valid, ks=ks)
+    if on_road is not None:
+        checked = np.ones(len(xy), dtype=bool) if checked is None else np.asarray(checked, dtype=bool)
+        valid = None if gt_valid is None else np.asarray(gt_valid)[checked]
+        for k in ks:
+            rate = metrics.offroad_k(on_road[checked], np.asarray(probs)[checked], k, valid)
+            out[f"offroad_rate_{k}"] = metrics.mean_skipping_nan(rate)
+        out["offroad_n_samples"] = float(checked.sum())
+    return out
+
+
+def evaluate_run(
+    run_dir: str | Path,
+    dataset: Dataset,
+    split: str = "test",
+    out_dir: str | Path | None = None,
+    save_predictions: bool = False,
+    batch_size: int = 256,
+    progress: bool = False,
+) -> dict[str, float]:
+    """Metrics of the run's best weights on ``split`` of ``dataset`` (clean or poisoned).
+
+    With ``out_dir`` (a new folder), writes ``metrics.json`` (the metrics plus what was evaluated)
+    and, with ``save_predictions``, ``predictions.npz`` (``sample_id``, ``index``, ``xy``, ``probs``
+    in the same order).
+    """
+    out_path = check_output_free(out_dir) if out_dir is not None else None
+    model, config = load_run(run_dir, dataset)
+    indices = dataset.split_indices(split)
+    if len(indices) == 0:
+        raise DataError(f"{dataset.path}: split {split!r} has no samples")
+    predicted = predict(model, dataset, indices, batch_size=batch_size, config=config, progress=progress)
+    truth = dataset.take(indices, ["fut_xy", "fut_valid"])
+    on_road, checked = on_road_mask(dataset, indices, predicted["xy"])
+    values = evaluate_predictions(
+        predicted["xy"], predicted["probs"], truth["fut_xy"][:, 0], truth["fut_valid"][:, 0], on_road=on_road,
+        checked=checked,
+    )  # fmt: skip
+    if out_path is not None:
+        _write_outputs(out_path, values, run_dir, dataset, split, indices, predicted if save_predictions else None)
+    return values
+
+
+def _write_outputs(
+    out_path: Path,
+    values: dict[str, float],
+    run_dir: str | Path,
+    dataset: Dataset,
+    split: str,
+    indices: NDArray[np.int64],
+    predicted: dict[str, NDArray] | None,
+) -> None:
+    tmp = out_path.with_name(f".{out_path.name}.tmp-{os.getpid()}")
+    tmp.mkdir(parents=True)
+    payload: dict[str, Any] = {
+        "metrics": values,
+        "run": str(Path(run_dir).resolve()),
+        "dataset": str(Path(dataset.path).resolve()),
+        "dataset_kind": dataset.info.get("kind"),
+        "split": split,
+        "n_samples": len(indices),
+        "code_version": code_version(),
+    }
+    write_json(tmp / METRICS_FILE, payload)
+    if predicted is not None:
+        sample_id = dataset.meta["sample_id"].to_numpy()[indices].astype(str)
+        with open(tmp / PREDICTIONS_FILE, "wb") as f:
+            np.savez(f, sample_id=sample_id, index=indices, xy=predicted["xy"], probs=predicted["probs"])
+    os.replace(tmp, out_path)
