@@ -21,7 +21,7 @@ from nuscenes_fixture import (
     write_nuscenes_fixture,
 )
 from trajbackdoor.cli import main
-from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, Dataset, load_dataset
+from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, Dataset, SampleConfig, load_dataset
 from trajbackdoor.data.nuscenes import (
     NUSCENES_TABLES,
     challenge_split_name,
@@ -183,6 +183,14 @@ def test_import_resumes_after_a_kill(fixture: NuScenesFixture, imported: Dataset
     assert resumed.meta["sample_id"].tolist() == imported.meta["sample_id"].tolist()
     for name in imported.arrays:
         np.testing.assert_array_equal(np.asarray(resumed.arrays[name]), np.asarray(imported.arrays[name]))
+
+
+def test_options_are_checked(fixture: NuScenesFixture, tmp_path: Path) -> None:
+    with pytest.raises(DataError, match=r"keyframes 0\.5 s apart"):
+        import_nuscenes(fixture.dataroot, tmp_path / "a", version="v1.0-mini", config=SampleConfig(dt_s=0.25))
+    with pytest.raises(DataError, match="unknown dataset split 'dev'"):
+        import_nuscenes(fixture.dataroot, tmp_path / "b", version="v1.0-mini", dataset_split="dev")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
 def test_split_names() -> None:

@@ -67,6 +67,8 @@ CATEGORY_AGENT_TYPES = {
 }
 #: Spacing of the devkit's arcline-path discretisation; RoadMap resamples to 1 m afterwards.
 LANE_DISCRETISATION_M = 0.5
+#: nuScenes annotates keyframes at 2 Hz: the dataset clock of this source.
+KEYFRAME_DT_S = 0.5
 HISTORY_S = 2.0
 FUTURE_S = 6.0
 DEFAULT_SHARD_INSTANCES = 1024
@@ -463,6 +465,8 @@ def import_nuscenes(
     from nuscenes.prediction import PredictHelper
 
     config = config or SampleConfig()
+    if abs(config.dt_s - KEYFRAME_DT_S) > 1e-9:
+        raise DataError(f"dt_s is {config.dt_s}; nuScenes annotations are keyframes {KEYFRAME_DT_S} s apart")
     dataroot = Path(dataroot)
     out = check_output_free(out)
     devkit_split = challenge_split_name(version, split)
