@@ -1,0 +1,113 @@
+"""Throughput of AutoBot-Ego on this CPU: training and inference samples/s, FLOPs/sample, GFLOP/s.
+
+    python bench/model.py --preset paper --batch 64          # the fast path
+    python bench/model.py --preset paper --batch 64 --plain  # plain path too (stand-in for the reference)
+
+Training = forward + loss + backward + gradient clipping + Adam step; inference = forward under
+no_grad in eval mode. Timings on a shared 2-core machine are noisy: each figure is the best of
+``--repeats`` timed runs of ``--steps`` steps after ``--warmup`` steps. FLOPs are counted by
+torch.utils.flop_counter.FlopCounterMode on one step (matmuls and attention; elementwise ops are not
+counted), so the fast path, which does less work for the same function, counts fewer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from trajbackdoor.models.autobot import AutoBotEgo, build_autobot
+from trajbackdoor.models.presets import PRESETS
+from trajbackdoor.models.synthetic import plausible_batch
+
+
+def count_flops(step: Callable[[], None]) -> int:
+    with FlopCounterMode(display=False) as counter:
+        step()
+    return int(counter.get_total_flops())
+
+
+def best_rate(step: Callable[[], None], batch_size: int, warmup: int, steps: int, repeats: int) -> float:
+    for _ in range(warmup):
+        step()
+    best = 0.0
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(steps):
+            step()
+        best = max(best, batch_size * steps / (time.perf_counter() - start))
+    return best
+
+
+def bench(model: AutoBotEgo, label: str, args: argparse.Namespace) -> None:
+    c = model.config
+    batch = plausible_batch(
+        args.batch,
+        history_frames=c.history_frames,
+        future_frames=c.future_frames,
+        max_agents=c.max_agents,
+        max_lanes=c.max_lanes,
+        lane_points=c.lane_points,
+        seed=1,
+    )
+    optimiser = torch.optim.Adam(model.parameters(), lr=7.5e-4, eps=1e-4)
+
+    def train_step() -> None:
+        model.train()
+        loss, _ = model.loss(model(batch), batch)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        optimiser.step()
+
+    def infer_step() -> None:
+        model.eval()
+        with torch.no_grad():
+            model(batch)
+
+    def infer_counted() -> None:
+        # The same forward with autograd recording: FlopCounterMode's module tracker fails under no_grad.
+        model.eval()
+        model(batch)
+
+    for name, step, counted in (("train", train_step, train_step), ("infer", infer_step, infer_counted)):
+        rate = best_rate(step, args.batch, args.warmup, args.steps, args.repeats)
+        flops = count_flops(counted) / args.batch
+        print(
+            f"{label:<5} {name:<5} preset={args.preset} batch={args.batch} modes={c.modes}: "
+            f"{rate:7.1f} samples/s  {flops / 1e6:7.1f} MFLOP/sample  {rate * flops / 1e9:6.1f} GFLOP/s "
+            f"(best of {args.repeats} x {args.steps} steps)",
+            flush=True,
+        )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", default="paper", choices=sorted(PRESETS))
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--modes", type=int, default=5)
+    parser.add_argument("--plain", action="store_true", help="also time the plain (reference-like) path")
+    parser.add_argument("--no-bf16", action="store_true", help="fast path in fp32")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the fast path's core")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    fast = build_autobot(args.preset, modes=args.modes, fast=True, bf16=not args.no_bf16, compile=args.compile)
+    n_params = sum(p.numel() for p in fast.parameters())
+    print(f"AutoBot-Ego preset={args.preset} modes={args.modes}: {n_params:,} parameters, {args.threads} threads")
+    if args.plain:
+        plain = build_autobot(args.preset, modes=args.modes, fast=False)
+        plain.load_state_dict(fast.state_dict())
+        bench(plain, "plain", args)
+    bench(fast, "fast", args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,467 @@
+"""AutoBot-Ego (Girgis et al., ICLR 2022), written from ../shared/docs/AUTOBOT.md.
+
+Encoder: the (x, y) of the target and its neighbours, embedded by one linear layer, go through
+``encoder_blocks`` blocks of a temporal transformer layer (over the history frames of each agent,
+sinusoidal position encoding added before it) and a social one (over the agents of each frame).
+Map encoder: every lane segment becomes one vector by an attention whose query is the target's
+present encoding and whose keys are the segment's points (x, y, yaw), then LayerNorm, a residual MLP
+and LayerNorm. Decoder: per mode a learned sequence of ``future_frames`` queries goes through
+``decoder_layers`` transformer decoder layers (causal self-attention, cross-attention to the target's
+encoded history), with a residual attention to the lane vectors before the second layer, and an MLP
+head gives mean, scale and correlation per step. Mode probabilities: learned per-mode seeds attend
+to the target's history, then (residually) to the lanes, then a linear layer and a softmax.
+
+Two execution paths share one set of parameters (identical ``state_dict`` keys), chosen by
+``fast``:
+
+* plain: what the reference does: sequence-first ``nn.MultiheadAttention`` with attention weights
+  materialised, contexts repeated per mode, every lane point embedded to d dimensions, fp32, eager.
+* fast: batch-first fused ``scaled_dot_product_attention``; modes folded into the query length so
+  keys and values are projected once per sample; the last social layer only computes the target's
+  row (the only one used afterwards); and the point-embedding, key and value projections of the map
+  attention are folded algebraically. The map attention has a single query per segment and both the
+  point embedding and the key/value projections are linear, so the scores are a dot product of the
+  3 raw point features with a per-sample, per-head 3-vector, and the output is the value projection
+  of the attention-weighted mean of the raw features: the same function of the same parameters, at
+  a few hundredths of the cost (this attention over 100 x 40 points dominates the plain path).
+  Optionally bf16 autocast over the transformer layers (inputs, map fold, heads stay fp32) and
+  ``torch.compile``.
+
+Invalid inputs (``*_valid`` False) are zeroed and masked, so padding never changes the output.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from trajbackdoor.errors import ConfigError, ModelError
+from trajbackdoor.models import presets
+from trajbackdoor.models.base import Batch, Prediction, register_model
+from trajbackdoor.models.losses import NLL_FAMILIES, autobot_loss
+
+
+@dataclass(frozen=True)
+class AutoBotConfig:
+    """Data shapes, sizes, loss weights and the execution path of an AutoBot-Ego model."""
+
+    history_frames: int = 5
+    future_frames: int = 12
+    max_agents: int = 8
+    max_lanes: int = 64
+    lane_points: int = 20
+    modes: int = 5
+    d_model: int = 128
+    heads: int = 16
+    map_heads: int = 8
+    encoder_blocks: int = 2
+    decoder_layers: int = 2
+    ff: int = 384
+    dropout: float = 0.1
+    nll: str = "laplace"
+    entropy_weight: float = 40.0
+    kl_weight: float = 20.0
+    wta_weight: float = 100.0
+    fast: bool = True
+    bf16: bool = True  # only used on the fast path
+    compile: bool = False  # torch.compile of the fast path's core
+
+    def __post_init__(self) -> None:
+        positive = ("history_frames", "future_frames", "max_agents", "max_lanes", "lane_points", "modes")
+        for name in (*positive, "d_model", "heads", "map_heads", "encoder_blocks", "ff"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"AutoBot config {name} = {getattr(self, name)}: must be >= 1")
+        if self.decoder_layers < 2:
+            raise ConfigError(f"AutoBot config decoder_layers = {self.decoder_layers}: the map attention needs >= 2")
+        for name in ("heads", "map_heads"):
+            if self.d_model % int(getattr(self, name)):
+                raise ConfigError(f"AutoBot config d_model = {self.d_model} is not divisible by {name}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"AutoBot config dropout = {self.dropout}: must be in [0, 1)")
+        if self.nll not in NLL_FAMILIES:
+            raise ConfigError(f"AutoBot config nll = {self.nll!r}: choose one of {NLL_FAMILIES}")
+
+
+# ------------------------------------------------------------------------------------ attention
+
+
+def attend(
+    mha: nn.MultiheadAttention,
+    query: torch.Tensor,
+    key: torch.Tensor,
+    key_valid: torch.Tensor | None,
+    fast: bool,
+    causal: bool = False,
+) -> torch.Tensor:
+    """Multi-head attention of ``query`` [N, Sq, d] over ``key`` = value [N, Sk, d], batch-first.
+
+    ``key_valid`` [N, Sk] (True = attend) must leave every row at least one valid key. ``query is
+    key`` selects the packed self-attention projection. Both paths read the parameters of ``mha``.
+    """
+    if not fast:
+        q_sf = query.transpose(0, 1)
+        k_sf = q_sf if key is query else key.transpose(0, 1)
+        mask = None
+        if causal:
+            size = query.shape[1]
+            mask = torch.ones(size, size, dtype=torch.bool, device=query.device).triu(1)
+        padding = None if key_valid is None else ~key_valid
+        out = mha(q_sf, k_sf, k_sf, key_padding_mask=padding, attn_mask=mask, need_weights=True)[0]
+        return out.transpose(0, 1)
+    n, sq, d = query.shape
+    sk = key.shape[1]
+    h = mha.num_heads
+    hd = d // h
+    weight, bias = mha.in_proj_weight, mha.in_proj_bias
+    if key is query:
+        qkv = F.linear(query, weight, bias).view(n, sq, 3, h, hd).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv[0], qkv[1], qkv[2]
+    else:
+        q = F.linear(query, weight[:d], bias[:d]).view(n, sq, h, hd).transpose(1, 2)
+        kv = F.linear(key, weight[d:], bias[d:]).view(n, sk, 2, h, hd).permute(2, 0, 3, 1, 4)
+        k, v = kv[0], kv[1]
+    mask = None if key_valid is None else key_valid[:, None, None, :]
+    dropout_p = mha.dropout if mha.training else 0.0
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout_p, is_causal=causal)
+    return mha.out_proj(out.transpose(1, 2).reshape(n, sq, d))
+
+
+class EncoderLayer(nn.Module):
+    """Post-norm transformer encoder layer (ReLU), parameter names as ``nn.TransformerEncoderLayer``."""
+
+    def __init__(self, d: int, heads: int, ff: int, dropout: float):
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(d, heads, dropout=dropout)
+        self.linear1 = nn.Linear(d, ff)
+        self.linear2 = nn.Linear(ff, d)
+        self.norm1 = nn.LayerNorm(d)
+        self.norm2 = nn.LayerNorm(d)
+        self.dropout = nn.Dropout(dropout)
+        self.dropout1 = nn.Dropout(dropout)
+        self.dropout2 = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, valid: torch.Tensor, fast: bool, only_first: bool = False) -> torch.Tensor:
+        """x [N, S, d] -> [N, S, d], or [N, 1, d] (the first row only) with ``only_first``."""
+        query = x[:, :1] if only_first else x
+        y = self.norm1(query + self.dropout1(attend(self.self_attn, query, x, valid, fast)))
+        return self.norm2(y + self.dropout2(self.linear2(self.dropout(F.relu(self.linear1(y))))))
+
+
+class DecoderLayer(nn.Module):
+    """Post-norm transformer decoder layer (ReLU), parameter names as ``nn.TransformerDecoderLayer``."""
+
+    def __init__(self, d: int, heads: int, ff: int, dropout: float):
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(d, heads, dropout=dropout)
+        self.multihead_attn = nn.MultiheadAttention(d, heads, dropout=dropout)
+        self.linear1 = nn.Linear(d, ff)
+        self.linear2 = nn.Linear(ff, d)
+        self.norm1 = nn.LayerNorm(d)
+        self.norm2 = nn.LayerNorm(d)
+        self.norm3 = nn.LayerNorm(d)
+        self.dropout = nn.Dropout(dropout)
+        self.dropout1 = nn.Dropout(dropout)
+        self.dropout2 = nn.Dropout(dropout)
+        self.dropout3 = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor, memory_valid: torch.Tensor, fast: bool) -> torch.Tensor:
+        """x [B, C, T, d] (C modes), memory [B, S, d] -> [B, C, T, d]."""
+        b, c, t, d = x.shape
+        flat = x.reshape(b * c, t, d)
+        x = self.norm1(x + self.dropout1(attend(self.self_attn, flat, flat, None, fast, causal=True).view(b, c, t, d)))
+        x = self.norm2(x + self.dropout2(cross_attend(self.multihead_attn, x, memory, memory_valid, fast)))
+        return self.norm3(x + self.dropout3(self.linear2(self.dropout(F.relu(self.linear1(x))))))
+
+
+def cross_attend(
+    mha: nn.MultiheadAttention, x: torch.Tensor, memory: torch.Tensor, memory_valid: torch.Tensor, fast: bool
+) -> torch.Tensor:
+    """Per-mode queries x [B, C, T, d] over per-sample memory [B, S, d] -> [B, C, T, d].
+
+    Fast: the modes join the query length, so the memory is projected once per sample. Plain: the
+    memory is repeated per mode, as the reference does.
+    """
+    b, c, t, d = x.shape
+    if fast:
+        return attend(mha, x.reshape(b, c * t, d), memory, memory_valid, True).view(b, c, t, d)
+    memory_rep = memory.repeat_interleave(c, dim=0)
+    valid_rep = memory_valid.repeat_interleave(c, dim=0)
+    return attend(mha, x.reshape(b * c, t, d), memory_rep, valid_rep, False).view(b, c, t, d)
+
+
+def sinusoidal_encoding(length: int, d: int) -> torch.Tensor:
+    """The transformer's sinusoidal position encoding [length, d]."""
+    position = torch.arange(length, dtype=torch.float32)[:, None]
+    frequency = torch.exp(torch.arange(0, d, 2, dtype=torch.float32) * (-math.log(10000.0) / d))
+    table = torch.zeros(length, d)
+    table[:, 0::2] = torch.sin(position * frequency)
+    table[:, 1::2] = torch.cos(position * frequency[: d // 2])
+    return table
+
+
+def lane_features(lane_xy: torch.Tensor, lane_valid: torch.Tensor) -> torch.Tensor:
+    """(x, y, yaw) [B, L, P, 3] of the lane points; zero where invalid.
+
+    The yaw of a point is the direction to the next valid point, or from the previous one at the
+    end of a segment (points are stored in driving order); 0 for an isolated point.
+    """
+    xy = torch.where(lane_valid[..., None], lane_xy, 0.0)
+    step = xy[:, :, 1:] - xy[:, :, :-1]  # [B, L, P-1, 2]
+    step_valid = (lane_valid[:, :, 1:] & lane_valid[:, :, :-1])[..., None]
+    step = torch.where(step_valid, step, 0.0)
+    zero = torch.zeros_like(step[:, :, :1])
+    forward, backward = torch.cat([step, zero], dim=2), torch.cat([zero, step], dim=2)
+    forward_valid = torch.cat([step_valid, torch.zeros_like(step_valid[:, :, :1])], dim=2)
+    direction = torch.where(forward_valid, forward, backward)
+    yaw = torch.atan2(direction[..., 1], direction[..., 0])
+    return torch.cat([xy, torch.where(lane_valid, yaw, 0.0)[..., None]], dim=-1)
+
+
+# ------------------------------------------------------------------------------------ the model
+
+
+class MapEncoder(nn.Module):
+    """One vector per lane segment: attention of the target's encoding over the segment's points."""
+
+    def __init__(self, d: int, heads: int, dropout: float):
+        super().__init__()
+        self.point_embed = nn.Linear(3, d)
+        self.attn = nn.MultiheadAttention(d, heads, dropout=dropout)
+        self.norm1 = nn.LayerNorm(d)
+        self.norm2 = nn.LayerNorm(d)
+        self.mlp = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Dropout(dropout), nn.Linear(d, d))
+
+    def forward(self, query: torch.Tensor, points: torch.Tensor, point_valid: torch.Tensor, fast: bool) -> torch.Tensor:
+        """query [B, d], points [B, L, P, 3], point_valid [B, L, P] (no row all False) -> [B, L, d]."""
+        b, lanes, n_points, _ = points.shape
+        d = query.shape[-1]
+        if fast:
+            seg = self._folded_attention(query, points, point_valid)
+        else:
+            keys = self.point_embed(points).view(b * lanes, n_points, d)
+            queries = query[:, None, None, :].expand(b, lanes, 1, d).reshape(b * lanes, 1, d)
+            seg = attend(self.attn, queries, keys, point_valid.view(b * lanes, n_points), False).view(b, lanes, d)
+        seg = self.norm1(seg)
+        return self.norm2(seg + self.mlp(seg))
+
+    def _folded_attention(self, query: torch.Tensor, points: torch.Tensor, point_valid: torch.Tensor) -> torch.Tensor:
+        """The same attention, with point embedding, key and value projections folded (see module doc)."""
+        d = query.shape[-1]
+        h = self.attn.num_heads
+        hd = d // h
+        weight, bias = self.attn.in_proj_weight, self.attn.in_proj_bias
+        w_embed, b_embed = self.point_embed.weight, self.point_embed.bias  # [d, 3], [d]
+        q = F.linear(query, weight[:d], bias[:d]).view(-1, h, hd)  # [B, h, hd]
+        key_map = (weight[d : 2 * d] @ w_embed).view(h, hd, 3)
+        # The key bias and the embedding bias only add a per-(sample, head) constant to the scores.
+        direction = torch.einsum("bhi,hic->bhc", q, key_map) / math.sqrt(hd)  # [B, h, 3]
+        scores = torch.einsum("blpc,bhc->blhp", points, direction)
+        scores = scores.masked_fill(~point_valid[:, :, None, :], float("-inf"))
+        weights = torch.softmax(scores, dim=-1)
+        if self.training and self.attn.dropout > 0.0:
+            weights = F.dropout(weights, p=self.attn.dropout)
+        mean_points = torch.einsum("blhp,blpc->blhc", weights, points)  # [B, L, h, 3]
+        total = weights.sum(-1, keepdim=True)  # [B, L, h, 1]: 1 without dropout
+        value_map = (weight[2 * d :] @ w_embed).view(h, hd, 3)
+        value_bias = (F.linear(b_embed, weight[2 * d :], bias[2 * d :])).view(h, hd)
+        out = torch.einsum("blhc,hic->blhi", mean_points, value_map) + total * value_bias
+        return self.attn.out_proj(out.flatten(-2))
+
+
+class AutoBotEgo(nn.Module):
+    """AutoBot-Ego behind the uniform interface: ``forward(batch) -> Prediction``, ``embed``, ``loss``."""
+
+    trainable = True
+
+    def __init__(self, config: AutoBotConfig):
+        super().__init__()
+        self.config = config
+        c = config
+        d = c.d_model
+        self.agent_embed = nn.Linear(2, d)
+        self.register_buffer("position_encoding", sinusoidal_encoding(c.history_frames, d), persistent=False)
+        self.temporal = nn.ModuleList([EncoderLayer(d, c.heads, c.ff, c.dropout) for _ in range(c.encoder_blocks)])
+        self.social = nn.ModuleList([EncoderLayer(d, c.heads, c.ff, c.dropout) for _ in range(c.encoder_blocks)])
+        self.map_encoder = MapEncoder(d, c.map_heads, c.dropout)
+        self.queries = nn.Parameter(torch.randn(c.modes, c.future_frames, d) / math.sqrt(d))
+        self.decoder = nn.ModuleList([DecoderLayer(d, c.heads, c.ff, c.dropout) for _ in range(c.decoder_layers)])
+        self.map_attn = nn.MultiheadAttention(d, c.heads, dropout=c.dropout)
+        self.output_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 5))
+        self.mode_seeds = nn.Parameter(torch.randn(c.modes, d) / math.sqrt(d))
+        self.mode_attn = nn.MultiheadAttention(d, c.heads, dropout=c.dropout)
+        self.mode_map_attn = nn.MultiheadAttention(d, c.heads, dropout=c.dropout)
+        self.mode_head = nn.Linear(d, 1)
+        self._core: Callable[..., tuple[torch.Tensor, ...]] = self._forward_tensors
+        if c.fast and c.compile:
+            self._core = torch.compile(self._forward_tensors, dynamic=False)
+
+    # ------------------------------------------------------------------ interface
+
+    def forward(self, batch: Batch) -> Prediction:
+        hist_xy, hist_valid, lane_xy, lane_valid = self._checked_inputs(batch)
+        xy, scale, rho, probs = self._core(hist_xy, hist_valid, lane_xy, lane_valid)
+        return Prediction(xy=xy, scale=scale, probs=probs, rho=rho)
+
+    def embed(self, batch: Batch) -> torch.Tensor:
+        """The target's context vector [B, d]: its encoding at the present frame."""
+        hist_xy, hist_valid, _, _ = self._checked_inputs(batch)
+        with self._autocast():
+            history = self._encode_agents(hist_xy, hist_valid)
+        return history[:, -1].float()
+
+    def loss(self, prediction: Prediction, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        c = self.config
+        return autobot_loss(
+            prediction,
+            batch,
+            nll=c.nll,
+            entropy_weight=c.entropy_weight,
+            kl_weight=c.kl_weight,
+            wta_weight=c.wta_weight,
+        )
+
+    # ------------------------------------------------------------------ internals
+
+    def _autocast(self) -> torch.autocast:
+        enabled = self.config.fast and self.config.bf16
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+
+    def _forward_tensors(
+        self, hist_xy: torch.Tensor, hist_valid: torch.Tensor, lane_xy: torch.Tensor, lane_valid: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        c = self.config
+        fast = c.fast
+        b = hist_xy.shape[0]
+        with self._autocast():
+            history = self._encode_agents(hist_xy, hist_valid)  # [B, H, d]
+        history = history.float()
+        history_valid = hist_valid[:, 0]
+
+        points = lane_features(lane_xy, lane_valid)
+        segment_valid = lane_valid.any(-1)  # [B, L]
+        # An empty segment attends to its (zeroed) points so that nothing is NaN; it is masked below.
+        point_valid = lane_valid | ~segment_valid[..., None]
+        has_map = segment_valid.any(-1)  # [B]
+        segment_valid = segment_valid.clone()
+        segment_valid[:, 0] |= ~has_map
+        map_gate = has_map.to(history.dtype)[:, None, None]
+        segments = self.map_encoder(history[:, -1], points, point_valid, fast)  # [B, L, d]
+
+        with self._autocast():
+            x = self.queries[None].expand(b, -1, -1, -1)  # [B, C, T, d]
+            for index, layer in enumerate(self.decoder):
+                if index == 1:
+                    x = x + map_gate[..., None] * cross_attend(self.map_attn, x, segments, segment_valid, fast)
+                x = layer(x, history, history_valid, fast)
+            seeds = self.mode_seeds[None].expand(b, -1, -1)  # [B, C, d]
+            modes = attend(self.mode_attn, seeds, history, history_valid, fast)
+            modes = modes + map_gate * attend(self.mode_map_attn, modes, segments, segment_valid, fast)
+        out = self.output_head(x.float())  # fp32: positions are tens of metres
+        logits = self.mode_head(modes.float()).squeeze(-1)
+        xy = out[..., :2]
+        scale = F.softplus(out[..., 2:4]) + 0.01
+        rho = 0.9 * torch.tanh(out[..., 4])
+        return xy, scale, rho, torch.softmax(logits, dim=-1)
+
+    def _encode_agents(self, hist_xy: torch.Tensor, hist_valid: torch.Tensor) -> torch.Tensor:
+        """The target's encoded history [B, H, d]."""
+        c = self.config
+        b, a, h, _ = hist_xy.shape
+        x = self.agent_embed(hist_xy)  # [B, A, H, d]
+        d = x.shape[-1]
+        # Never a row without a valid key: an absent agent attends to its own (zeroed) frames, and a
+        # frame where nobody is valid attends to the target slot; neither reaches the target's output.
+        temporal_valid = (hist_valid | ~hist_valid.any(-1, keepdim=True)).reshape(b * a, h)
+        social_valid = hist_valid.transpose(1, 2).clone()  # [B, H, A]
+        social_valid[:, :, 0] |= ~social_valid.any(-1)
+        social_valid = social_valid.reshape(b * h, a)
+        for index in range(c.encoder_blocks):
+            t = (x + self.position_encoding.to(x.dtype)).reshape(b * a, h, d)
+            x = self.temporal[index](t, temporal_valid, c.fast).view(b, a, h, d)
+            s = x.transpose(1, 2).reshape(b * h, a, d)
+            last = index == c.encoder_blocks - 1
+            if last and c.fast:
+                return self.social[index](s, social_valid, True, only_first=True).view(b, h, d)
+            x = self.social[index](s, social_valid, c.fast).view(b, h, a, d).transpose(1, 2)
+        return x[:, 0]
+
+    def _checked_inputs(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Shape and value checks with a clear :class:`ModelError`; invalid entries zeroed."""
+        c = self.config
+        expected = {
+            "hist_xy": (c.max_agents, c.history_frames, 2),
+            "hist_valid": (c.max_agents, c.history_frames),
+            "lane_xy": (c.max_lanes, c.lane_points, 2),
+            "lane_valid": (c.max_lanes, c.lane_points),
+        }
+        tensors = {name: getattr(batch, name) for name in expected}
+        size = tensors["hist_xy"].shape[0] if tensors["hist_xy"].dim() else -1
+        for name, shape in expected.items():
+            tensor = tensors[name]
+            if tuple(tensor.shape[1:]) != shape or tensor.shape[0] != size:
+                raise ModelError(
+                    f"batch {name} has shape {tuple(tensor.shape)}; this model was built for "
+                    f"[B, {', '.join(map(str, shape))}] (history_frames={c.history_frames}, "
+                    f"max_agents={c.max_agents}, max_lanes={c.max_lanes}, lane_points={c.lane_points})"
+                )
+        if size == 0:
+            raise ModelError("batch is empty")
+        hist_valid = tensors["hist_valid"].bool()
+        lane_valid = tensors["lane_valid"].bool()
+        if not bool(hist_valid[:, 0, -1].all()):
+            bad = int((~hist_valid[:, 0, -1]).nonzero()[0, 0])
+            raise ModelError(f"batch hist_valid: the target (slot 0) is not valid at the present frame in sample {bad}")
+        hist_xy = torch.where(hist_valid[..., None], tensors["hist_xy"].float(), 0.0)
+        lane_xy = torch.where(lane_valid[..., None], tensors["lane_xy"].float(), 0.0)
+        for name, tensor in (("hist_xy", hist_xy), ("lane_xy", lane_xy)):
+            if not bool(torch.isfinite(tensor).all()):
+                bad = int((~torch.isfinite(tensor)).flatten(1).any(-1).nonzero()[0, 0])
+                raise ModelError(f"batch {name}: non-finite value at a valid entry of sample {bad}")
+        return hist_xy, hist_valid, lane_xy, lane_valid
+
+
+@register_model("autobot-ego")
+def build_autobot(
+    preset: str = "small",
+    *,
+    modes: int = 5,
+    history_frames: int | None = None,
+    future_frames: int | None = None,
+    max_agents: int | None = None,
+    max_lanes: int | None = None,
+    lane_points: int | None = None,
+    fast: bool = True,
+    **overrides: Any,
+) -> AutoBotEgo:
+    """An AutoBot-Ego of a preset (``paper`` or ``small``); data shapes left None come from the preset.
+
+    Other keywords override :class:`AutoBotConfig` fields (``d_model``, ``nll``, ``bf16``, ``compile``, ...).
+    """
+    values: dict[str, Any] = {**asdict(AutoBotConfig()), **presets.preset(preset)}
+    shapes = {
+        "history_frames": history_frames,
+        "future_frames": future_frames,
+        "max_agents": max_agents,
+        "max_lanes": max_lanes,
+        "lane_points": lane_points,
+    }
+    values.update({key: value for key, value in shapes.items() if value is not None})
+    known = {f.name for f in fields(AutoBotConfig)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ConfigError(f"unknown AutoBot option(s) {unknown}; known: {sorted(known)}")
+    values.update(overrides, modes=modes, fast=fast)
+    return AutoBotEgo(AutoBotConfig(**values))
+
+
+def with_path(model: AutoBotEgo, fast: bool, **changes: Any) -> AutoBotEgo:
+    """A copy of ``model`` (same weights) running the other execution path, e.g. to compare them."""
+    twin = AutoBotEgo(replace(model.config, fast=fast, **changes))
+    twin.load_state_dict(model.state_dict())
+    return twin.train(model.training)

@@ -1,0 +1,52 @@
+"""Named AutoBot-Ego sizes: the paper's configuration and a small one for demos on 2 CPU cores.
+
+A preset holds hyperparameters and the data shapes it was meant for; the data shapes given to
+:func:`trajbackdoor.models.autobot.build_autobot` (the dataset's) take precedence.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from trajbackdoor.errors import ConfigError
+
+#: name -> keyword arguments of :class:`trajbackdoor.models.autobot.AutoBotConfig`.
+PRESETS: dict[str, dict[str, Any]] = {
+    # Girgis et al. (ICLR 2022) nuScenes configuration, ~1.47 M parameters: d 128, 16 heads,
+    # 2 encoder blocks (temporal + social) + 2 decoder layers, ff 384, dropout 0.1,
+    # target + 7 neighbours, 100 lane segments x 40 points.
+    "paper": {
+        "d_model": 128,
+        "heads": 16,
+        "map_heads": 8,
+        "encoder_blocks": 2,
+        "decoder_layers": 2,
+        "ff": 384,
+        "dropout": 0.1,
+        "max_agents": 8,
+        "max_lanes": 100,
+        "lane_points": 40,
+    },
+    # Demo size (~0.24 M parameters): d 64, 8 heads (4 for the map), 1 encoder block + 2 decoder
+    # layers (the map attention sits before the second decoder layer), ff 192, on the default
+    # dataset shapes (64 lanes x 20 points). Trains an epoch of ~20k samples in about a minute on 2 cores.
+    "small": {
+        "d_model": 64,
+        "heads": 8,
+        "map_heads": 4,
+        "encoder_blocks": 1,
+        "decoder_layers": 2,
+        "ff": 192,
+        "dropout": 0.1,
+        "max_agents": 8,
+        "max_lanes": 64,
+        "lane_points": 20,
+    },
+}
+
+
+def preset(name: str) -> dict[str, Any]:
+    """A copy of the preset's keyword arguments; a clear error for an unknown name."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown AutoBot preset {name!r}; choose one of {sorted(PRESETS)}")
+    return dict(PRESETS[name])
