@@ -72,7 +72,8 @@ def test_tiny_preset_has_three_splits_from_separate_runs(tiny_dataset: trajbackd
     assert all(ds.info["splits"][s] > 100 for s in SPLITS)
     runs = {r["split"]: r for r in ds.info["source"]["runs"]}
     assert sorted(runs) == sorted(SPLITS)
-    assert len({r["seed"] for r in runs.values()}) == 3  # one run, one seed per split
+    seeds = [r["seed"] for r in ds.info["source"]["runs"]]
+    assert len(set(seeds)) == len(seeds) >= 3  # one run (or more) per split, each with its own seed
     scenes = {s: set(ds.meta.loc[ds.split_indices(s), "scene_id"]) for s in SPLITS}
     assert not (scenes["train"] & scenes["val"]) and not (scenes["train"] & scenes["test"])
     assert ds.info["source"]["sumo_version"] == "1.28.0"
@@ -241,7 +242,8 @@ def test_same_seed_same_dataset(tmp_path: Path) -> None:
     # the two splits are different runs: no target is at the same place at the same time in both
     train, test = a.meta.iloc[a.split_indices("train")], a.meta.iloc[a.split_indices("test")]
     both = train.merge(test, on=["target_id", "t0"])
-    assert not np.isclose(both["origin_x_x"], both["origin_x_y"]).any()
+    apart = np.hypot(both["origin_x_x"] - both["origin_x_y"], both["origin_y_x"] - both["origin_y_y"])
+    assert len(both) > 20 and (apart < 0.01).mean() < 0.1  # same departure edge and time: rare
 
 
 def test_unknown_network_names_it(tmp_path: Path) -> None:

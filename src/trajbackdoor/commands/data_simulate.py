@@ -28,8 +28,9 @@ def register(app: CliApp) -> None:
         ),
         seed: int = typer.Option(0, "--seed", help="Seed; each split runs with its own seed derived from it."),
         strict: bool = typer.Option(False, "--strict", help="Fail when any sample is skipped."),
+        jobs: int | None = typer.Option(None, "--jobs", min=1, help="SUMO runs at once (default: CPU count, <= 4)."),
     ) -> None:
-        """Simulate traffic with SUMO (one run per split) and write target-centric samples."""
+        """Simulate traffic with SUMO (separate runs per split) and write target-centric samples."""
         from trajbackdoor.data import sumo
 
         if minutes is not None and preset is not None:
@@ -48,7 +49,7 @@ def register(app: CliApp) -> None:
                 progress.update(tasks[step], completed=done, total=total)
 
             path = sumo.simulate_dataset(
-                out, network=network, minutes=per_split, seed=seed, strict=strict, progress=report
+                out, network=network, minutes=per_split, seed=seed, strict=strict, progress=report, jobs=jobs
             )
         from trajbackdoor.data.dataset import load_dataset
 

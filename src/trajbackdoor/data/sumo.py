@@ -1,7 +1,8 @@
 """The embedded default data source: traffic simulated by SUMO on a generated grid or real city maps.
 
-One split = one simulation run with its own seed (splits never share a vehicle or a moment), so
-train, val and test are independent. A run goes:
+A split is made of simulation runs of its own, each with its own seed (splits never share a
+vehicle or a moment), so train, val and test are independent; a long split is cut into several
+runs of at most ``RunConfig.shard_minutes`` that SUMO simulates in parallel. A run goes:
 
 1. network: ``grid`` is made by ``netgenerate`` (5 x 5 junctions with traffic lights, 2 lanes per
    direction); the OSM city networks ship with SUMO (``$SUMO_HOME/tools/game``);
@@ -38,6 +39,7 @@ import tempfile
 import time
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -127,6 +129,8 @@ class RunConfig:
     #: SUMO's ``--time-to-teleport`` (seconds a blocked vehicle waits before it is teleported);
     #: ``None`` keeps SUMO's default (300 s).
     time_to_teleport_s: float | None = None
+    #: A split longer than this is simulated as several runs (own seeds, in parallel).
+    shard_minutes: float = 30.0
 
 
 @dataclass
@@ -172,9 +176,11 @@ def network_spec(name: str) -> NetworkSpec:
     return NETWORKS[name]
 
 
-def split_seed(seed: int, split: str) -> int:
-    """The seed of a split's run, derived from the dataset seed (distinct runs per split)."""
-    return (int(seed) * 1000 + 1 + SPLITS.index(split)) % (2**31 - 1)
+def split_seed(seed: int, split: str, shard: int = 0) -> int:
+    """The seed of a run (a split's shard), derived from the dataset seed: distinct for every run."""
+    if not 0 <= shard < 100:
+        raise ConfigError(f"a split has at most 100 runs, got shard {shard}; raise RunConfig.shard_minutes")
+    return (int(seed) * 1000 + 1 + 100 * SPLITS.index(split) + shard) % (2**31 - 1)
 
 
 def split_minutes(network: str, minutes: float | None = None, preset: str | None = None) -> dict[str, float]:
@@ -578,6 +584,30 @@ def convert_run(
 ProgressHook = Callable[[str, float, float], None]
 
 
+@dataclass(frozen=True)
+class PlannedRun:
+    """One simulation run of the plan: a split's shard, its seed and length."""
+
+    split: str
+    shard: int
+    seed: int
+    minutes: float
+
+
+def plan_runs(minutes: Mapping[str, float], seed: int, shard_minutes: float) -> list[PlannedRun]:
+    """Cut each split's minutes into shards of at most ``shard_minutes`` (runs of equal length).
+
+    Shards are separate runs with their own seeds, so they can be simulated in parallel.
+    """
+    plan = []
+    for split in SPLITS:
+        if split not in minutes:
+            continue
+        n = max(1, math.ceil(minutes[split] / shard_minutes - 1e-9))
+        plan += [PlannedRun(split, k, split_seed(seed, split, k), round(minutes[split] / n, 6)) for k in range(n)]
+    return plan
+
+
 def simulate_dataset(
     out: str | Path,
     network: str = "grid",
@@ -587,12 +617,16 @@ def simulate_dataset(
     config: SampleConfig | None = None,
     run: RunConfig | None = None,
     progress: ProgressHook | None = None,
+    jobs: int | None = None,
 ) -> Path:
-    """Simulate one run per split on ``network`` and write the dataset to ``out``.
+    """Simulate the runs of each split on ``network`` and write the dataset to ``out``.
 
     ``minutes`` maps split -> simulated minutes after the warm-up (splits left out are not
-    simulated); default: the ``demo`` preset. ``strict`` turns any skipped sample into an error.
-    ``progress(step, done, total)`` is told how far each step is.
+    simulated); default: the ``demo`` preset. A split longer than ``run.shard_minutes`` is made of
+    several runs. ``jobs`` SUMO processes run at once (default: the CPU count, at most 4) while
+    finished runs are converted, in a fixed order, so the output does not depend on ``jobs``.
+    ``strict`` turns any skipped sample into an error. ``progress(step, done, total)`` is told how
+    far each step is.
     """
     spec = network_spec(network)
     out = check_output_free(out)
@@ -607,14 +641,12 @@ def simulate_dataset(
     run = run or RunConfig()
     if abs(config.dt_s - 0.5) > 1e-9:
         raise ConfigError(f"the SUMO source records every 0.5 s; SampleConfig.dt_s is {config.dt_s}")
+    jobs = jobs or min(os.cpu_count() or 1, 4)
     report = progress or (lambda step, done, total: None)
+    plan = plan_runs(minutes, seed, run.shard_minutes)
     with tempfile.TemporaryDirectory(prefix="trajbackdoor-sumo-") as tmp:
         workdir = Path(tmp)
         net_path, net_commands = prepare_network(network, workdir)
-        report("map", 0, 1)
-        road_map = road_map_from_net(net_path, network)
-        report("map", 1, 1)
-        results: list[RunResult] = []
         source: dict[str, Any] = {
             "kind": "sumo",
             "network": network,
@@ -622,29 +654,48 @@ def simulate_dataset(
             "network_file": str(net_path).replace(str(sumo_home()), "$SUMO_HOME") if spec.sumo_path else "grid.net.xml",
             "network_commands": net_commands,
             "seed": int(seed),
+            "minutes": minutes,
             "sumo_version": sumo_version(),
             "step_length_s": run.step_length_s,
             "record_period_s": config.dt_s,
             "warmup_s": run.warmup_s,
             "stride_frames": run.stride_frames,
             "lanechange_duration_s": run.lanechange_duration_s,
+            "time_to_teleport_s": run.time_to_teleport_s,
             "demand": {"period_s": spec.period_s, "fringe_factor": spec.fringe_factor,
                        "min_distance_m": spec.min_distance_m, "car_types": CAR_TYPES},
             "runs": [],
         }  # fmt: skip
-        with DatasetWriter(out, config, source) as writer:
-            writer.add_map(road_map)
-            for split in SPLITS:
-                if split not in minutes:
-                    continue
-                run_dir = workdir / split
+        window_s = (config.history_frames + config.future_frames) * config.dt_s
+        with (
+            DatasetWriter(out, config, source) as writer,
+            ThreadPoolExecutor(max_workers=jobs) as pool,
+        ):
+            futures = []
+            for planned in plan:  # SUMO runs in subprocesses: threads are enough to overlap them
+                run_dir = workdir / f"{planned.split}-{planned.shard}"
                 run_dir.mkdir()
-                result = _simulate_split(
-                    net_path, spec, road_map, run_dir, split, split_seed(seed, split), minutes[split], config, run,
-                    writer, report,
-                )  # fmt: skip
-                results.append(result)
-                shutil.rmtree(run_dir, ignore_errors=True)
+                end_s = math.ceil((run.warmup_s + planned.minutes * 60.0 + window_s) / config.dt_s) * config.dt_s
+                futures.append(pool.submit(simulate_run, net_path, spec, run_dir, planned.seed, end_s, run))
+            report("map", 0, 1)
+            road_map = road_map_from_net(net_path, network)
+            writer.add_map(road_map)
+            report("map", 1, 1)
+            results: list[RunResult] = []
+            try:
+                for i, (planned, future) in enumerate(zip(plan, futures, strict=True)):
+                    report("simulate", i, len(plan))
+                    fcd, commands, statistics, seconds = future.result()
+                    report("simulate", i + 1, len(plan))
+                    results.append(
+                        _convert_planned(planned, fcd, commands, statistics, seconds, spec, road_map, config, run,
+                                         writer, report)
+                    )  # fmt: skip
+                    shutil.rmtree(fcd.parent, ignore_errors=True)
+            except BaseException:
+                for future in futures:
+                    future.cancel()
+                raise
             writer.source["runs"] = [
                 {
                     "split": r.split,
@@ -663,24 +714,19 @@ def simulate_dataset(
             return writer.close()
 
 
-def _simulate_split(
-    net_path: Path,
+def _convert_planned(
+    planned: PlannedRun,
+    fcd: Path,
+    commands: list[list[str]],
+    statistics: dict[str, Any],
+    seconds: dict[str, float],
     spec: NetworkSpec,
     road_map: RoadMap,
-    run_dir: Path,
-    split: str,
-    seed: int,
-    minutes: float,
     config: SampleConfig,
     run: RunConfig,
     writer: DatasetWriter,
     report: ProgressHook,
 ) -> RunResult:
-    end_s = run.warmup_s + minutes * 60.0 + (config.history_frames + config.future_frames) * config.dt_s
-    end_s = math.ceil(end_s / config.dt_s) * config.dt_s
-    report(f"simulate {split}", 0, 1)
-    fcd, commands, statistics, seconds = simulate_run(net_path, spec, run_dir, seed, end_s, run)
-    report(f"simulate {split}", 1, 1)
     start = time.perf_counter()
     tracks = read_fcd(fcd, config.dt_s)
     skipped: dict[str, int] = {}
@@ -690,16 +736,17 @@ def _simulate_split(
             skipped[reason] = skipped.get(reason, 0) + count
             writer.count_skip(reason, count)
 
+    step = f"convert {planned.split}" + (f" {planned.shard}" if planned.shard else "")
     n = convert_run(
         tracks,
         road_map,
         config,
         run,
-        split,
-        f"sumo-{spec.name}-{split}-seed{seed}",
+        planned.split,
+        f"sumo-{spec.name}-{planned.split}-seed{planned.seed}",
         writer.add,
         skip,
-        on_chunk=lambda done, total: report(f"convert {split}", done, total),
+        on_chunk=lambda done, total: report(step, done, total),
     )
     seconds["convert_s"] = time.perf_counter() - start
-    return RunResult(split, seed, minutes, n, skipped, commands, statistics, seconds)
+    return RunResult(planned.split, planned.seed, planned.minutes, n, skipped, commands, statistics, seconds)
