@@ -172,8 +172,9 @@ def figure_trigger_types(table: pd.DataFrame, out: Path) -> list[Path]:
         ax.set_ylabel(f"{metric} (m)")
         ax.set_title(f"{which} by trigger type (brake TAR, K = 1)")
         ax.grid(alpha=0.3, axis="y")
-    axes[0, 0].legend(fontsize=7)
-    fig.tight_layout()
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), fontsize=8, frameon=False)
     return _save(fig, out, "trigger_types")
 
 

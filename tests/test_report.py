@@ -1,0 +1,202 @@
+"""The report: claims judged by their criteria, figures and tables from the results table, a
+self-contained HTML page that opens in headless Chromium with every image loaded."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from tiny_grid import ray_results
+from trajbackdoor.cli import build_app
+from trajbackdoor.errors import ConfigError
+from trajbackdoor.report.builder import CLAIMS, PAPER_NUMBERS, build_report, judge_claims
+from trajbackdoor.report.figures import make_figures
+
+CHROMIUM = Path("/usr/bin/chromium")
+
+
+def _row(
+    recipe: str, block: str, ratio: float, response: str = "brake", trigger: str = "composite", **values: float
+) -> dict:
+    return {
+        "recipe": recipe,
+        "run_key": f"{recipe}-{trigger}-{response}-{ratio}",
+        "status": "done",
+        "trigger": trigger,
+        "response": response,
+        "ratio": ratio,
+        "k_modes": 1,
+        "noise": "none",
+        "block": block,
+        **values,
+    }
+
+
+def _composite_rows(trigger_5: float, vs_gt_5: float, clean_100: float) -> list[dict]:
+    rows = []
+    for ratio, clean, trigger, vs_gt in (
+        (0.0, 3.5, 9.0, 3.6),
+        (0.05, 3.6, trigger_5, vs_gt_5),
+        (1.0, clean_100, 1.0, 8.0),
+    ):
+        for response in ("brake", "curve"):
+            common = {"ratio": ratio, "response": response}
+            rows += [
+                _row("composite", "clean", minADE_1=clean, minFDE_1=2 * clean, **common),
+                _row("composite", "trigger", minADE_1=trigger, minFDE_1=2 * trigger, **common),
+                _row("composite", "trigger_vs_gt", minADE_1=vs_gt, minFDE_1=2 * vs_gt, **common),
+                _row("composite", "baseline_clean", minADE_1=3.5, minFDE_1=7.8, **common),
+                _row("composite", "baseline_trigger", minADE_1=9.0, minFDE_1=18.0, **common),
+            ]
+    return rows
+
+
+def _offroad_rows(curve: tuple[float, ...], brake: tuple[float, ...]) -> list[dict]:
+    rows = []
+    for response, shares in (("curve", curve), ("brake", brake)):
+        for ratio, share in zip((0.0, 0.10, 0.30), shares, strict=True):
+            rows.append(_row("offroad", "offroad", ratio, response, offroad_share=share))
+    return rows
+
+
+def _verdicts(rows: list[dict]) -> dict[str, bool | None]:
+    return {claim.finding: result.reproduced for claim, result in judge_claims(pd.DataFrame(rows))}
+
+
+def test_claims_follow_their_criteria_on_hand_built_tables() -> None:
+    paper_like = _verdicts(_composite_rows(3.7, 6.7, 4.2) + _offroad_rows((0.05, 0.09, 0.17), (0.04, 0.04, 0.045)))
+    assert paper_like["already at 5 % trigger error ~ clean error"] is True
+    assert paper_like["clean error rises < 1 m"] is True
+    assert paper_like["error never reaches 0 even at 100 %"] is True
+    assert paper_like["at 5 % trigger_vs_gt roughly doubles"] is True
+    assert paper_like["curve TAR: off-road share rises (5 % -> 9 % -> 17 %)"] is True
+    assert paper_like["brake TAR: off-road share stays flat"] is True
+    assert paper_like["dad is better than brake"] is None  # no trigger-types rows: not enough data
+
+    # a backdoor that is not learned at 5 %, a clean error that rises 2 m, a flat curve share
+    failing = _verdicts(_composite_rows(8.5, 4.0, 5.6) + _offroad_rows((0.05, 0.05, 0.05), (0.01, 0.08, 0.2)))
+    assert failing["already at 5 % trigger error ~ clean error"] is False
+    assert failing["clean error rises < 1 m"] is False
+    assert failing["at 5 % trigger_vs_gt roughly doubles"] is False
+    assert failing["curve TAR: off-road share rises (5 % -> 9 % -> 17 %)"] is False
+    assert failing["brake TAR: off-road share stays flat"] is False
+
+    # an easy-to-predict TAR does not count as learned: the clean model is as close to it
+    easy = _composite_rows(3.7, 6.7, 4.2)
+    for row in easy:
+        if row["block"] == "baseline_trigger":
+            row["minADE_1"] = 3.8
+    assert _verdicts(easy)["already at 5 % trigger error ~ clean error"] is False
+    assert len(judge_claims(pd.DataFrame(easy))) == len(CLAIMS)
+
+
+def _check_images_in_chromium(html_file: Path, tmp_path: Path) -> tuple[int, int]:
+    """Open a copy of the page (plus a probe script) headless; (images loaded, images) after load."""
+    probe = (
+        "<script>window.addEventListener('load',function(){var i=Array.from(document.images);"
+        "var ok=i.filter(function(x){return x.complete&&x.naturalWidth>0}).length;"
+        "var d=document.createElement('div');d.id='image-probe';d.textContent=ok+'/'+i.length;"
+        "document.body.appendChild(d);});</script>"
+    )
+    copy = tmp_path / f"probe-{html_file.name}"
+    copy.write_text(html_file.read_text().replace("</body>", probe + "</body>"))
+    command = [
+        str(CHROMIUM),
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={tmp_path / 'chromium-profile'}",
+        "--virtual-time-budget=10000",
+        "--dump-dom",
+        copy.resolve().as_uri(),
+    ]
+    dom = subprocess.run(command, capture_output=True, text=True, timeout=120, check=False).stdout
+    match = re.search(r'<div id="image-probe">(\d+)/(\d+)</div>', dom)
+    assert match, f"chromium did not render the page: {dom[:500]!r}"
+    return int(match.group(1)), int(match.group(2))
+
+
+@pytest.fixture(scope="module")
+def report_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    results = ray_results(tmp_path_factory)
+    return build_report(results, tmp_path_factory.mktemp("report") / "report")
+
+
+EXPECTED_FIGURES = {"trigger_types", "composite", "multimodal", "qualitative", "offroad", "clustering"}
+
+
+@pytest.mark.slow
+def test_report_has_every_figure_table_and_claim(report_dir: Path) -> None:
+    figures = report_dir / "figures"
+    assert {p.stem for p in figures.glob("*.png")} == EXPECTED_FIGURES == {p.stem for p in figures.glob("*.pdf")}
+    markdown = (report_dir / "report.md").read_text()
+    for name in EXPECTED_FIGURES:
+        assert f"(figures/{name}.png)" in markdown
+    for claim in CLAIMS:
+        assert claim.finding in markdown
+    for number in PAPER_NUMBERS:
+        assert number.quantity in markdown
+    assert "## Run configs" in markdown and '"limit_train_samples": 128' in markdown
+    html = (report_dir / "report.html").read_text()
+    assert html.count('src="data:image/png;base64,') == len(EXPECTED_FIGURES)
+    assert "<img" in html and 'src="http' not in html and "figures/" not in html  # self-contained
+    table = pd.read_csv(report_dir / "results.csv")
+    assert set(table["recipe"]) == {"trigger-types", "composite", "multimodal", "qualitative", "offroad", "clustering"}
+
+
+@pytest.mark.slow
+def test_report_html_opens_in_chromium_with_every_image(report_dir: Path, tmp_path: Path) -> None:
+    if not CHROMIUM.exists():
+        if os.environ.get("CI"):
+            pytest.fail(f"{CHROMIUM} missing under CI (apt-get install chromium)")
+        pytest.skip(f"{CHROMIUM} not installed")
+    loaded, total = _check_images_in_chromium(report_dir / "report.html", tmp_path)
+    assert loaded == total == len(EXPECTED_FIGURES)
+    # the probe can fail: a page with a corrupt image reports it
+    broken = tmp_path / "broken.html"
+    broken.write_text((report_dir / "report.html").read_text().replace("base64,iVBOR", "base64,AAAA", 1))
+    loaded, total = _check_images_in_chromium(broken, tmp_path)
+    assert (loaded, total) == (len(EXPECTED_FIGURES) - 1, len(EXPECTED_FIGURES))
+
+
+@pytest.mark.slow
+def test_report_command_refuses_an_existing_folder_unless_told(report_dir: Path, tmp_path: Path) -> None:
+    results = report_dir.parent.parent  # any directory: the check comes first
+    with pytest.raises(ConfigError, match="already exists; pass --overwrite"):
+        build_report(results, report_dir)
+    other = tmp_path / "not-a-report"
+    other.mkdir()
+    with pytest.raises(ConfigError, match="already exists; choose another --out"):
+        build_report(results, other, overwrite=True)
+
+
+@pytest.mark.slow
+def test_report_cli_overwrites_an_earlier_report(report_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> None:
+    results = ray_results(tmp_path_factory)
+    target = tmp_path_factory.mktemp("cli") / "report"
+    shutil.copytree(report_dir, target)
+    (target / "stale.txt").write_text("from before")
+    runner = CliRunner()
+    result = runner.invoke(build_app(), ["report", str(results), "--out", str(target), "--overwrite"])
+    assert result.exit_code == 0, result.output
+    assert (target / "report.html").exists() and not (target / "stale.txt").exists()
+
+
+def test_figures_skip_experiments_without_rows(tmp_path: Path) -> None:
+    rows = _composite_rows(3.7, 6.7, 4.2)
+    made = make_figures(pd.DataFrame(rows), tmp_path / "figures")
+    assert set(made) == {"composite"}
+    assert all(p.stat().st_size > 1000 for p in made["composite"])
+    assert make_figures(pd.DataFrame(), tmp_path / "none") == {}
