@@ -68,6 +68,7 @@ def mine_dad_profile(
 ) -> DadProfile:
     """The centroid of the rarest k-means cluster of history speed profiles with a (-, +, -) shape."""
     from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
 
     profiles = history_speed_profiles(dataset, indices)
     profiles = profiles[profiles.max(axis=1, initial=0.0) >= min_speed_mps] if len(profiles) else profiles
@@ -81,7 +82,8 @@ def mine_dad_profile(
         profiles = profiles[np.sort(rng.choice(len(profiles), max_profiles, replace=False))]
     k = n_clusters
     while True:
-        kmeans = KMeans(n_clusters=k, n_init=2, random_state=seed).fit(profiles)
+        with threadpool_limits(1):  # small problem: OpenMP threads cost more than they give (and vary)
+            kmeans = KMeans(n_clusters=k, n_init=2, random_state=seed).fit(profiles)
         counts = np.bincount(kmeans.labels_, minlength=k)
         centroids = kmeans.cluster_centers_
         candidates = [c for c in range(k) if counts[c] > 0 and sign_pattern(centroids[c]) == (-1, 1, -1)]

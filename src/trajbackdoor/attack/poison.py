@@ -121,6 +121,9 @@ def _attack_batch(
             break
         sub = batch.subset(pending)
         placement = trigger.propose(sub, draws[attempt, pending])
+        # check exactly what will be stored (float32), so that a re-check of the data agrees
+        placement.xy = placement.xy.astype(np.float32).astype(np.float64)
+        placement.yaw_rad = placement.yaw_rad.astype(np.float32).astype(np.float64)
         insert_slot, full = choose_insert_slot(sub, placement.keep_slot)
         chosen = np.where(placement.slot >= 0, placement.slot, insert_slot)
         size = np.broadcast_to(np.asarray(TRIGGER_VEHICLE_SIZE_M), (len(pending), 2)).copy()

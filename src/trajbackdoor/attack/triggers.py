@@ -13,17 +13,21 @@ Conventions shared by all triggers:
   global coordinates with the sample's ``origin_x, origin_y, origin_yaw``, driven along the map's
   lane graph with :meth:`RoadMap.walk` (straightest continuation at junctions) by one arc-length
   station per frame, and transformed back. Where the anchor matches no lane or the lane graph ends
-  before a station, the whole trajectory falls back to a path without the map: for the target, its
+  before a station, or where the walk does not realise the requested distances (a gap between a
+  lane and its successor would make a jump), the whole trajectory falls back to a path without
+  the map: for the target, its
   own observed path (history + future) extended straight along its first and last heading; for
   any other anchor, the straight line along the anchor's heading. ``placed_on_lane`` in the
   manifest says which was used.
 - Inserted vehicles are 4.5 m x 1.8 m (the paper: typical vehicle width 1.77 m), type vehicle.
 - Slot rule for an inserted vehicle: the first free slot (``agent_type == -1``, never slot 0); if
-  every slot is taken, the neighbour farthest from the target at the present is replaced (its
-  slot is reported as ``replaced_agent``). The behavioural trigger never replaces the agent it
+  every slot is taken, the neighbour farthest from the target at the present is replaced (a
+  neighbour not observed at the present counts as farther than any observed one); the manifest
+  says ``replaced_agent``. The behavioural trigger never replaces the agent it
   mimics.
 - ``mode="modify"`` (brake, dad, composite) changes an existing vehicle instead of inserting one:
-  it keeps the vehicle's start pose and lane and replaces its motion by the manoeuvre.
+  it starts from the vehicle's pose at the start of the history (snapped to its lane centre by
+  the lane walk) and replaces its motion by the manoeuvre.
 
 Randomness comes only from ``draws``: uniform numbers ``[n, N_DRAWS]`` per sample and attempt,
 drawn once per dataset row from the seed, so a sample gets the same trigger whatever else is
@@ -262,7 +266,12 @@ def walk_along_lane(
         global_xy = local_to_global(anchor_xy, batch.origin_xy, batch.origin_yaw)
         global_yaw = np.asarray(anchor_yaw) + batch.origin_yaw
         walked = road_map.walk(global_xy, global_yaw, stations)
-        on_lane = np.asarray(walked.reached.all(axis=1), dtype=bool)
+        # the walk must realise the requested motion: a gap between a lane and its successor
+        # would be a jump, so such a trajectory takes the fallback path instead
+        step_m = np.linalg.norm(np.diff(walked.xy, axis=1), axis=-1)
+        wanted_m = np.abs(np.diff(stations, axis=1))
+        faithful = (np.abs(step_m - wanted_m) <= 0.1 + 0.02 * wanted_m).all(axis=1)
+        on_lane = np.asarray(walked.reached.all(axis=1) & faithful, dtype=bool)
         xy = global_to_local(walked.xy, batch.origin_xy[:, None], batch.origin_yaw[:, None])
         yaw = np.asarray(wrap_angle(walked.yaw_rad - batch.origin_yaw[:, None]), dtype=np.float64)
     off = np.flatnonzero(~on_lane)
@@ -310,8 +319,10 @@ def choose_insert_slot(
     free[:, 0] = False
     has_free = free.any(axis=1)
     first_free = np.argmax(free, axis=1)
+    h = batch.config.history_frames
     distance = present_distance_m(batch)
-    distance = np.where(np.isfinite(distance), distance, 1e12)  # a typed slot never observed: farthest
+    distance = np.where(np.isfinite(distance), distance, 0.0)
+    distance = np.where(batch.arrays["hist_valid"][:, :, h - 1], distance, distance + 1e12)  # unobserved now: first
     distance[:, 0] = -np.inf
     if keep_slot is not None:
         distance[np.arange(n), np.asarray(keep_slot)] = -np.inf

@@ -1,0 +1,197 @@
+"""Poisoning: exact counts, a sparse overlay over untouched clean data, determinism, bad input."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from attack_data import nuscenes, scratch, straight_road, tiny_sumo
+from trajbackdoor.attack.dad import EXTRAS_KEY
+from trajbackdoor.attack.poison import make_triggered, poison_dataset
+from trajbackdoor.cli import main
+from trajbackdoor.data.dataset import Dataset, load_dataset
+from trajbackdoor.errors import AttackError, ConfigError
+
+REQUIRED_COLUMNS = {"sample_id", "row", "trigger", "response", "trigger_slot", "v0_mps", "placement_distance_m", "seed"}
+
+
+def tree_digest(path: Path) -> dict[str, str]:
+    """SHA-256 of every file under ``path``, by relative name."""
+    return {
+        str(f.relative_to(path)): hashlib.sha256(f.read_bytes()).hexdigest()
+        for f in sorted(path.rglob("*"))
+        if f.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def sumo() -> Dataset:
+    return load_dataset(tiny_sumo())
+
+
+@pytest.fixture(scope="module")
+def nus(scenarionet_dir: Path) -> Dataset:
+    return load_dataset(nuscenes(scenarionet_dir))
+
+
+@pytest.fixture(scope="module")
+def sumo_poisoned(sumo: Dataset) -> tuple[Path, dict[str, str]]:
+    before = tree_digest(sumo.path)
+    out = poison_dataset(sumo, "composite", "curve", 0.05, 0, scratch("poisoned"))
+    return out, before
+
+
+def assert_overlay_is_exact(clean: Dataset, poisoned: Dataset, ratio: float) -> None:
+    train = clean.split_indices("train")
+    manifest = poisoned.manifest
+    assert manifest is not None
+    assert len(manifest) == round(ratio * len(train))
+    assert REQUIRED_COLUMNS <= set(manifest.columns)
+    rows = manifest["row"].to_numpy()
+    assert np.all(np.isin(rows, train)) and len(np.unique(rows)) == len(rows)
+    np.testing.assert_array_equal(clean.meta["sample_id"].to_numpy()[rows], manifest["sample_id"].to_numpy())
+    untouched = np.setdiff1d(np.arange(len(clean)), rows)
+    for name in clean.arrays:
+        # unpoisoned rows: bit-identical to the clean data
+        np.testing.assert_array_equal(poisoned.take(untouched, [name])[name], clean.take(untouched, [name])[name])
+    new, old = poisoned.take(rows), clean.take(rows)
+    slot = manifest["trigger_slot"].to_numpy()
+    keep = np.ones(old["agent_type"].shape, dtype=bool)
+    keep[np.arange(len(rows)), slot] = False
+    np.testing.assert_array_equal(new["hist_xy"][:, 0], old["hist_xy"][:, 0])  # the target's past is real
+    assert not np.array_equal(new["fut_xy"][:, 0], old["fut_xy"][:, 0])  # its future is the TAR
+    keep_future = keep.copy()
+    keep_future[:, 0] = False
+    np.testing.assert_array_equal(new["fut_xy"][keep_future], old["fut_xy"][keep_future])
+    np.testing.assert_array_equal(new["hist_xy"][keep], old["hist_xy"][keep])
+    np.testing.assert_array_equal(new["lane_xy"], old["lane_xy"])
+
+
+def test_sumo_poisoning_writes_an_exact_sparse_overlay(
+    sumo: Dataset, sumo_poisoned: tuple[Path, dict[str, str]]
+) -> None:
+    out, before = sumo_poisoned
+    poisoned = load_dataset(out)
+    assert poisoned.info["kind"] == "overlay"
+    assert_overlay_is_exact(sumo, poisoned, 0.05)
+    assert tree_digest(sumo.path) == before  # the clean dataset is never written to
+    attack = poisoned.info["attack"]
+    assert attack["n_poisoned"] == len(poisoned.manifest) and attack["trigger"] == "composite"
+    assert attack["n_tried"] >= attack["n_poisoned"]
+    assert sum(attack["skipped"].values()) == attack["n_tried"] - attack["n_poisoned"]
+    assert set(np.load(out / "overlay" / "rows.npy")) == set(poisoned.manifest["row"])
+    assert not (out / "arrays").exists()  # sparse: no full copy
+
+
+def test_real_nuscenes_poisoning(nus: Dataset) -> None:
+    out = poison_dataset(nus, "composite", "brake", 0.5, 1, scratch("nus-poisoned"))
+    poisoned = load_dataset(out)
+    assert_overlay_is_exact(nus, poisoned, 0.5)
+    manifest = poisoned.manifest
+    assert manifest is not None and (manifest["seed"] == 1).all()
+    rows = manifest["row"].to_numpy()
+    h = nus.config.history_frames
+    xy = poisoned.take(rows, ["hist_xy"])["hist_xy"][np.arange(len(rows)), manifest["trigger_slot"].to_numpy()]
+    assert np.all(xy[:, h - 1, 0] < 0)  # the composite trigger vehicle is behind the target
+
+
+def test_same_seed_same_bytes_other_seed_other_selection(
+    sumo: Dataset, sumo_poisoned: tuple[Path, dict[str, str]]
+) -> None:
+    first, _ = sumo_poisoned
+    again = poison_dataset(sumo, "composite", "curve", 0.05, 0, scratch("again"))
+    assert tree_digest(again) == tree_digest(first)
+    other = poison_dataset(sumo, "composite", "curve", 0.05, 1, scratch("other"))
+    rows_first = set(load_dataset(first).manifest["row"])
+    rows_other = set(load_dataset(other).manifest["row"])
+    assert len(rows_first) == len(rows_other)
+    assert rows_first != rows_other
+
+
+def test_ratio_zero_and_the_cli(sumo: Dataset, capsys: pytest.CaptureFixture[str]) -> None:
+    empty = load_dataset(poison_dataset(sumo, "brake", "brake", 0.0, 0, scratch("empty")))
+    assert empty.manifest is not None and len(empty.manifest) == 0
+    out = scratch("cli")
+    args = ["poison", str(sumo.path), "--trigger", "spatial-back", "--response", "brake", "--ratio", "0.02"]
+    main([*args, "--seed", "0", "--out", str(out), "--trigger-param", "distance_m=20"])
+    poisoned = load_dataset(out)
+    assert len(poisoned.manifest) == round(0.02 * len(sumo.split_indices("train")))
+    assert (poisoned.manifest["trigger_distance_m"] == 20.0).all()
+    assert "poisoned" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main([*args[:-1], "1.5", "--out", str(scratch("bad"))])
+    assert exit_info.value.code == 2
+    assert "--ratio" in capsys.readouterr().err
+
+
+def test_dad_profile_is_stored_and_reused_at_test_time(sumo: Dataset) -> None:
+    out = poison_dataset(sumo, "dad", "brake", 0.05, 0, scratch("dad"))
+    poisoned = load_dataset(out)
+    profile = poisoned.extras[EXTRAS_KEY]
+    assert profile.shape == (sumo.config.history_frames - 1,)
+    assert poisoned.info["attack"]["trigger_params"]["speed_profile_mps"] == pytest.approx(profile.tolist())
+    test = sumo.split_indices("test")[:100]
+    explicit = make_triggered(sumo, test, "dad", "brake", 0, dad_profile=profile)
+    stored = make_triggered(poisoned, test, "dad", "brake", 0)  # a poisoned dataset's stored profile
+    np.testing.assert_array_equal(explicit.indices, stored.indices)
+    np.testing.assert_array_equal(explicit.arrays["hist_xy"], stored.arrays["hist_xy"])
+    assert np.allclose(explicit.manifest["v0_mps"], profile[0])
+
+
+def test_make_triggered_skips_and_counts_but_does_not_replace(sumo: Dataset) -> None:
+    test = sumo.split_indices("test")
+    result = make_triggered(sumo, test, "composite", "curve", seed=0)
+    assert len(result.indices) + sum(result.skipped.values()) == len(test)
+    assert sum(result.skipped.values()) > 0
+    assert np.all(np.isin(result.indices, test))
+    np.testing.assert_array_equal(result.indices, test[np.isin(test, result.indices)])  # order kept
+    assert len(result.manifest) == len(result.indices)
+    np.testing.assert_array_equal(result.manifest["row"], result.indices)
+    n = len(result.indices)
+    for name, value in result.arrays.items():
+        assert value.shape == (n, *sumo.specs[name][0])
+    assert result.original_fut_xy.shape == (n, sumo.config.future_frames, 2)
+
+
+def test_bad_ratio_names_and_requests_write_nothing(sumo: Dataset, nus: Dataset) -> None:
+    cases = [
+        (sumo, "composite", "curve", -0.1, ConfigError, "--ratio"),
+        (sumo, "composite", "curve", 1.5, ConfigError, "--ratio"),
+        (sumo, "composite", "curve", float("nan"), ConfigError, "--ratio"),
+        (sumo, "teleport", "curve", 0.1, AttackError, "unknown trigger 'teleport'"),
+        (sumo, "composite", "swerve", 0.1, AttackError, "unknown response 'swerve'"),
+        # 7 of the 43 real targets have no complete future: 100 % cannot be poisoned plausibly
+        (nus, "composite", "brake", 1.0, AttackError, "can be poisoned plausibly"),
+    ]
+    for dataset, trigger, response, ratio, error, message in cases:
+        out = scratch("never")
+        with pytest.raises(error, match=message):
+            poison_dataset(dataset, trigger, response, ratio, 0, out)
+        assert not out.exists() and not list(out.parent.iterdir())
+
+
+def test_maps_without_lanes_or_drivable_area_are_refused() -> None:
+    no_lanes = load_dataset(straight_road(lanes=False))
+    no_area = load_dataset(straight_road(drivable=False))
+    out = scratch("never")
+    with pytest.raises(AttackError, match="has no lanes"):
+        poison_dataset(no_lanes, "composite", "brake", 0.1, 0, out)
+    with pytest.raises(AttackError, match="has no drivable area"):
+        poison_dataset(no_area, "behavioral", "brake", 0.1, 0, out)
+    with pytest.raises(AttackError, match="has no drivable area"):
+        make_triggered(no_area, no_area.split_indices("test"), "composite", "brake", 0)
+    assert not out.exists()
+    # the behavioral trigger needs no lanes: the lane-free road can be poisoned with it
+    poisoned = load_dataset(poison_dataset(no_lanes, "behavioral", "brake", 0.1, 0, scratch("ok")))
+    assert len(poisoned.manifest) == round(0.1 * len(no_lanes.split_indices("train")))
+
+
+def test_poisoning_an_overlay_or_an_existing_folder_is_refused(sumo_poisoned: tuple[Path, dict[str, str]]) -> None:
+    out, _ = sumo_poisoned
+    with pytest.raises(AttackError, match="already a poisoned dataset"):
+        poison_dataset(out, "composite", "brake", 0.1, 0, scratch("never"))
+    with pytest.raises(Exception, match="already exists"):
+        poison_dataset(load_dataset(out).clean, "composite", "brake", 0.1, 0, out)
