@@ -10,11 +10,16 @@ runs of at most ``RunConfig.shard_minutes`` that SUMO simulates in parallel. A r
    from a small distribution of passenger car sizes;
 3. simulation: ``sumo`` with a physics step of 0.1 s (finer than the 0.5 s recording), smooth lane
    changes (``--lanechange.duration 3``; without it a lane change is a 3.2 m jump in one step),
-   floating car data written every 0.5 s as Parquet (read with pyarrow: 1 M rows in < 1 s; the XML
-   form is 4x larger and slow to parse);
+   floating car data written every 0.5 s as Parquet. Measured here (one hour of ``grid``, 1 M
+   rows): pyarrow reads the Parquet in ~0.9 s, the XML form (4x larger) takes ~5 s with
+   ``iterparse``; stepping SUMO through TraCI and asking for positions is ~3x slower than SUMO
+   writing FCD itself, and libsumo is not part of the ``eclipse-sumo`` wheel;
 4. conversion: SUMO's position is the front bumper and its angle is degrees clockwise from north,
    so ``yaw_rad = pi/2 - radians(angle)`` and ``centre = front - length/2 * (cos yaw, sin yaw)``;
-   tracks are cut where a vehicle jumps (teleports after a jam, or a gap in its record);
+   tracks are cut where a vehicle jumps (a gap in its record, as a teleport leaves, or a 0.5 s
+   step longer than its speeds allow + 2 m); the pieces become separate agents (``id~1``, ...),
+   so no neighbour jumps inside a sample either. SUMO's angle is the lane tangent at the front
+   bumper, so in tight junction turns the heading can lag the body's by a few tenths of a radian;
 5. samples: each vehicle's record is cut into windows of ``H + T`` frames (8.5 s) with a stride of
    ``H + T`` frames, so the windows of one vehicle never overlap; the present is the window's
    frame ``H - 1``. A window with a position jump is dropped and counted
@@ -25,7 +30,12 @@ runs of at most ``RunConfig.shard_minutes`` that SUMO simulates in parallel. A r
 The road map of a network (``map_id`` = its name) comes from the same ``.net.xml`` via sumolib:
 lanes that allow passenger cars, internal junction lanes included so the lane graph is connected
 through junctions; the drivable area is the union of the lanes buffered by half their width plus
-the junction shapes. Runs are deterministic: the same seed gives the same dataset, byte for byte.
+the junction shapes. Runs are deterministic: the same seed gives the same dataset, byte for byte
+(command lines are recorded with ``$SUMO_HOME`` and run-folder-relative paths).
+
+Presets (:data:`PRESETS`) are target sample counts per split; the minutes follow from the
+network's measured yield (:attr:`NetworkSpec.samples_per_minute`). ``--minutes M`` sets the train
+run and scales val and test by the nuScenes prediction split (8,560 and 9,041 per 32,186).
 """
 
 from __future__ import annotations
