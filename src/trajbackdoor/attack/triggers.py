@@ -12,26 +12,26 @@ Conventions shared by all triggers:
 - "Along the lane" means: the anchor pose (usually the target at the present) is converted to
   global coordinates with the sample's ``origin_x, origin_y, origin_yaw``, driven along the map's
   lane graph with :meth:`RoadMap.walk` (straightest continuation at junctions) by one arc-length
-  station per frame, and transformed back. Where the anchor matches no lane or the lane graph ends
-  before a station, or where the walk does not realise the requested distances (a gap between a
-  lane and its successor would make a jump), the whole trajectory falls back to a path without
-  the map: for the target, its
-  own observed path (history + future) extended straight along its first and last heading; for
-  any other anchor, the straight line along the anchor's heading. ``placed_on_lane`` in the
-  manifest says which was used.
+  station per frame, and transformed back. Fallback: where the anchor matches no lane, the lane
+  graph ends before a station, or the walk does not realise the requested distances (a gap
+  between a lane and its successor would be a jump), the whole trajectory follows a path without
+  the map instead: for the target, its own observed path (history + future) extended straight
+  along its first and last heading; for any other anchor, the straight line along its heading.
+  ``placed_on_lane`` in the manifest says which was used. The plausibility checks then judge the
+  result like any other (a fallback path that leaves the road is rejected, not bent).
 - Inserted vehicles are 4.5 m x 1.8 m (the paper: typical vehicle width 1.77 m), type vehicle.
 - Slot rule for an inserted vehicle: the first free slot (``agent_type == -1``, never slot 0); if
   every slot is taken, the neighbour farthest from the target at the present is replaced (a
   neighbour not observed at the present counts as farther than any observed one); the manifest
-  says ``replaced_agent``. The behavioural trigger never replaces the agent it
-  mimics.
+  says ``replaced_agent``. The behavioural trigger never replaces the agent it mimics.
 - ``mode="modify"`` (brake, dad, composite) changes an existing vehicle instead of inserting one:
   it starts from the vehicle's pose at the start of the history (snapped to its lane centre by
   the lane walk) and replaces its motion by the manoeuvre.
 
 Randomness comes only from ``draws``: uniform numbers ``[n, N_DRAWS]`` per sample and attempt,
 drawn once per dataset row from the seed, so a sample gets the same trigger whatever else is
-poisoned with it.
+poisoned with it. :mod:`trajbackdoor.attack.poison` makes up to three attempts per sample (fresh
+draws: another noise value, another lane point, the other side) before skipping it.
 """
 
 from __future__ import annotations
