@@ -173,6 +173,16 @@ def test_bad_ratio_names_and_requests_write_nothing(sumo: Dataset, nus: Dataset)
         assert not out.exists() and not list(out.parent.iterdir())
 
 
+def test_allow_fewer_poisons_every_plausible_sample(nus: Dataset) -> None:
+    plausible = make_triggered(nus, nus.split_indices("train"), "composite", "brake", seed=0)
+    out = poison_dataset(nus, "composite", "brake", 1.0, 0, scratch("all"), allow_fewer=True)
+    poisoned = load_dataset(out)
+    assert sorted(poisoned.manifest["row"]) == sorted(plausible.indices)
+    assert poisoned.info["attack"]["n_requested"] == len(nus.split_indices("train"))
+    assert poisoned.info["attack"]["n_poisoned"] == len(plausible.indices)
+    assert poisoned.info["attack"]["skipped"] == plausible.skipped
+
+
 def test_maps_without_lanes_or_drivable_area_are_refused() -> None:
     no_lanes = load_dataset(straight_road(lanes=False))
     no_area = load_dataset(straight_road(drivable=False))

@@ -331,8 +331,13 @@ def poison_dataset(
     max_attempts: int = DEFAULT_MAX_ATTEMPTS,
     chunk_size: int = DEFAULT_CHUNK,
     progress: Progress | None = None,
+    allow_fewer: bool = False,
 ) -> Path:
     """Poison ``round(ratio * N_split)`` samples of ``split`` and write the overlay at ``out``.
+
+    ``allow_fewer`` poisons every plausible sample when fewer than asked can be (e.g. ratio 1.0
+    on data where some samples have no plausible placement) instead of raising; ``dataset.json``
+    then records both ``n_requested`` and ``n_poisoned``.
 
     ``load_dataset(out)`` then shows the poisoned view, with ``.manifest`` (one row per poisoned
     sample, sorted by row) and, for ``dad``, ``.extras["dad_speed_profile_mps"]``. Raises
@@ -366,14 +371,19 @@ def poison_dataset(
         if progress is not None:
             progress(min(n_ok, n_requested), n_requested)
     reasons = np.concatenate([o.reason for o in outcomes]) if outcomes else np.zeros(0, dtype=object)
+    short = n_ok < n_requested
+    if short and allow_fewer:
+        n_requested = n_ok
     if n_ok < n_requested:
         raise AttackError(
             f"{data.path}: only {n_ok} of {len(split_rows)} {split} samples can be poisoned plausibly with "
             f"{built_trigger.name}/{built_response.name}, {n_requested} asked (ratio {ratio}); "
-            f"skipped: {_count(reasons)}"
+            f"skipped: {_count(reasons)} (allow_fewer / --allow-fewer poisons all plausible ones instead)"
         )
     ok_all = np.concatenate([o.ok for o in outcomes]) if outcomes else np.zeros(0, dtype=bool)
     last = int(np.flatnonzero(ok_all)[n_requested - 1]) if n_requested else -1
+    if short:  # every candidate was tried
+        last = len(ok_all) - 1
     skipped = _count(reasons[: last + 1])
     table = pd.concat([o.table for o in outcomes], ignore_index=True) if outcomes else _manifest_table(
         data, np.zeros(0, dtype=np.int64), built_trigger, built_response, seed, {}
@@ -399,7 +409,7 @@ def poison_dataset(
             "seed": seed,
             "split": split,
             "n_split": len(split_rows),
-            "n_requested": n_requested,
+            "n_requested": round(ratio * len(split_rows)),
             "n_poisoned": len(table),
             "n_tried": last + 1,
             "skipped": skipped,

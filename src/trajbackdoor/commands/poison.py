@@ -40,6 +40,9 @@ def register(app: CliApp) -> None:
         split: str = typer.Option("train", "--split", help="Split to poison."),
         trigger_param: list[str] = typer.Option([], "--trigger-param", help="Trigger parameter KEY=VALUE."),
         response_param: list[str] = typer.Option([], "--response-param", help="Response parameter KEY=VALUE."),
+        allow_fewer: bool = typer.Option(
+            False, "--allow-fewer", help="Poison all plausible samples when fewer than asked can be (else an error)."
+        ),
     ) -> None:
         """Poison round(ratio x N) samples of a split with a trigger and a TAR; the clean data is not touched."""
         from trajbackdoor.attack.poison import poison_dataset
@@ -57,11 +60,12 @@ def register(app: CliApp) -> None:
 
             path = poison_dataset(
                 data, trigger, response, ratio, seed, out, split=split, trigger_params=trigger_params,
-                response_params=response_params, progress=report,
+                response_params=response_params, progress=report, allow_fewer=allow_fewer,
             )  # fmt: skip
         attack = load_dataset(path).info["attack"]
         console.print(
-            f"wrote {path}: {attack['n_poisoned']} of {attack['n_split']} {split} samples poisoned with "
+            f"wrote {path}: {attack['n_poisoned']} of {attack['n_split']} {split} samples poisoned "
+            f"({attack['n_requested']} asked) with "
             f"{attack['trigger']}/{attack['response']} (seed {attack['seed']}); "
             f"skipped on the way: {attack['skipped'] or 'none'}"
         )
