@@ -95,7 +95,14 @@ class _Interrupt(L.Callback):
 
 
 def test_resume_continues_to_the_same_result(sumo_tiny: Dataset, tmp_path: Path) -> None:
-    options = {**QUICK, "noise": "mask-half-past", "mirror": True, "lr_milestones": [1]}
+    options = {
+        **QUICK,
+        "limit_train_samples": 64,
+        "limit_val_samples": 32,
+        "noise": "mask-half-past",
+        "mirror": True,
+        "lr_milestones": [1],
+    }
     straight = train(TrainConfig(data=sumo_tiny.path, out=tmp_path / "a", epochs=2, **options))
     # one epoch, then resumed to two
     train(TrainConfig(data=sumo_tiny.path, out=tmp_path / "b", epochs=1, **options))
@@ -135,10 +142,27 @@ def test_constant_velocity_baseline_runs_through_train_and_evaluate(sumo_tiny: D
     if "constant-velocity" not in MODELS:
         pytest.skip("the constant-velocity baseline is not registered")
     run = train(TrainConfig(data=sumo_tiny.path, out=tmp_path / "cv", model="constant-velocity", **QUICK))
+    assert not (run / "checkpoints" / "last.ckpt").exists()  # nothing to fit
     values = evaluate_run(run, sumo_tiny, "test")
     assert np.isfinite(values["minADE_1"]) and values["minADE_1"] > 0.0
+    assert values["minADE_5"] == pytest.approx(values["minADE_1"])  # identical modes
     # constant velocity extrapolates the present speed: on real traffic it is right to within metres
     assert values["minADE_1"] < 15.0
+
+
+def test_cli_train_and_evaluate(sumo_tiny: Dataset, tmp_path: Path) -> None:
+    run = tmp_path / "cli-run"
+    args = ["train", "--data", str(sumo_tiny.path), "--out", str(run), "--model", "constant-velocity", "--modes", "1"]
+    cli.main([*args, "--limit-val", "64", "--no-progress"])
+    assert (run / "best.pt").exists() and (run / "log.csv").exists()
+    with pytest.raises(SystemExit) as refused:  # an existing run directory is never overwritten
+        cli.main(args)
+    assert refused.value.code == 2
+    cli.main(["evaluate", str(run), "--data", str(sumo_tiny.path), "--split", "val", "--save-predictions"])
+    saved = json.loads((run / "eval-val" / "metrics.json").read_text())
+    assert saved["split"] == "val" and saved["n_samples"] == len(sumo_tiny.split_indices("val"))
+    assert {"minADE_1", "minFDE_1", "miss_rate_2m_1", "offroad_rate_1"} <= set(saved["metrics"])
+    assert (run / "eval-val" / "predictions.npz").exists()
 
 
 def test_bad_inputs_give_clear_errors(trained_run: Path, sumo_tiny: Dataset, tmp_path: Path) -> None:

@@ -84,6 +84,7 @@ def evaluate_run(
     save_predictions: bool = False,
     batch_size: int = 256,
     progress: bool = False,
+    device: str = "cpu",
 ) -> dict[str, float]:
     """Metrics of the run's best weights on ``split`` of ``dataset`` (clean or poisoned).
 
@@ -96,7 +97,7 @@ def evaluate_run(
     indices = dataset.split_indices(split)
     if len(indices) == 0:
         raise DataError(f"{dataset.path}: split {split!r} has no samples")
-    predicted = predict(model, dataset, indices, batch_size=batch_size, config=config, progress=progress)
+    predicted = predict(model, dataset, indices, batch_size, config, device, progress)
     truth = dataset.take(indices, ["fut_xy", "fut_valid"])
     on_road, checked = on_road_mask(dataset, indices, predicted["xy"])
     values = evaluate_predictions(

@@ -26,6 +26,7 @@ from __future__ import annotations
 import csv
 import inspect
 import json
+import logging
 import os
 import platform
 import sys
@@ -514,6 +515,8 @@ def train(config: TrainConfig, resume: bool = False, callbacks: Sequence[L.Callb
         return run_dir
     if config.deterministic and config.accelerator != "cpu":
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    if not config.progress:  # library use (experiment grids): no banner lines per run
+        logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     recorder = RunRecorder(run_dir, config.monitor)
     trainer = L.Trainer(
         max_epochs=config.epochs,
