@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -55,8 +53,10 @@ def test_curve_on_a_straight_road_is_the_formula() -> None:
 
 
 @pytest.fixture(scope="module", params=["sumo", "nuscenes"])
-def dataset(request: pytest.FixtureRequest, scenarionet_dir: Path) -> Dataset:
-    return load_dataset(tiny_sumo() if request.param == "sumo" else nuscenes(scenarionet_dir))
+def dataset(request: pytest.FixtureRequest) -> Dataset:
+    if request.param == "sumo":
+        return load_dataset(tiny_sumo())
+    return load_dataset(nuscenes(request.getfixturevalue("scenarionet_dir")))
 
 
 def test_brake_tar_keeps_the_original_path_and_slows_to_rest(dataset: Dataset) -> None:
