@@ -295,7 +295,9 @@ class TrajectoryModule(L.LightningModule):
                 "lower the learning rate or check the data"
             )
         n = len(batch)
-        self.log("train/loss", total.detach(), on_step=False, on_epoch=True, batch_size=n, sync_dist=True)
+        self.log(
+            "train/loss", total.detach(), on_step=False, on_epoch=True, batch_size=n, sync_dist=True, prog_bar=True
+        )
         for name, value in parts.items():
             self.log(f"train/{name}", value.detach(), on_step=False, on_epoch=True, batch_size=n, sync_dist=True)
         return total
