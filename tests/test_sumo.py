@@ -139,6 +139,22 @@ def test_targets_on_drivable_area(tiny_dataset: trajbackdoor.data.dataset.Datase
     assert (n_succ > 0).all() and (n_pred > 0).all()
 
 
+def test_real_osm_network(tmp_path: Path) -> None:
+    """Ingolstadt (an OSM network shipped with SUMO, gzipped): samples on its roads, lanes along +x."""
+    out = sumo.simulate_dataset(tmp_path / "in", "ingolstadt", {"train": 1.0}, seed=2, run=sumo.RunConfig(warmup_s=30))
+    ds = trajbackdoor.load_dataset(str(out))
+    assert len(ds) > 50 and ds.map_ids() == ["ingolstadt"]
+    assert ds.info["source"]["network_file"] == "$SUMO_HOME/tools/game/fkk_in/ingolstadt.net.xml.gz"
+    road_map = ds.road_map("ingolstadt")
+    assert road_map.on_road(ds.meta[["origin_x", "origin_y"]].to_numpy()).all()
+    a = ds.take(np.arange(len(ds)), ["lane_xy", "lane_valid"])
+    xy, valid = a["lane_xy"], a["lane_valid"]
+    pair = valid[:, :, 1:] & valid[:, :, :-1]
+    direction = np.arctan2(np.diff(xy[..., 1], axis=2), np.diff(xy[..., 0], axis=2))
+    near = pair & (np.linalg.norm(xy[:, :, :-1], axis=-1) < 2.0)
+    assert (near & (np.abs(wrap_angle(direction)) < np.deg2rad(30))).any(axis=(1, 2)).mean() > 0.95
+
+
 # --------------------------------------------------------------------------- against the raw run
 
 
