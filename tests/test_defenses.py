@@ -217,6 +217,7 @@ def test_cluster_budgets_on_hand_built_labels() -> None:
     is_tar[-1] = True  # cluster 3: p = 1/3 -> 12, capped at its size 3
     out = cluster_budgets(labels, 4, is_tar)
     assert out["paper_budget"] == 7 + 1 + 3 and out["n_tar_clusters"] == 3
+    assert out["paper_budget_majority"] == 7 + 1  # clusters 0 and 1 are at least half TARs
     assert out["honest_budget"] == 7 + 4 + 7 + 3  # 7 per cluster (share 0.5), capped by size
     assert out["honest_detection_probability"] == pytest.approx(1.0)  # clusters 1 and 3 inspected whole
     only_first = cluster_budgets(labels, 4, np.arange(len(labels)) < 5)
@@ -430,3 +431,20 @@ def test_offroad_is_near_zero_on_real_nuscenes_futures_and_rises_with_the_curve_
     assert curved.summary["offroad_share"] >= report.summary["offroad_share"] + 0.1
     assert curved.summary["offroad_share_poisoned"] > curved.summary["offroad_share_untouched"]
     assert not (curved.flagged & ~np.isin(curved.rows, rows)).any()  # untouched rows stay on the road
+
+
+def test_demo_defenses_write_and_print_both_reports(
+    three_groups: tuple[Path, Path, np.ndarray], tmp_path: Path
+) -> None:
+    from rich.console import Console
+
+    from trajbackdoor.commands.defend import run_demo_defenses
+
+    console = Console(record=True, width=200)
+    outcomes = run_demo_defenses(three_groups[1], tmp_path, console)
+    assert set(outcomes) == {"offroad", "clustering"}
+    assert outcomes["clustering"].report.tables["budgets"]["k"].max() == 140 // 4
+    assert (tmp_path / "defense-clustering" / "budget_vs_k.png").exists()
+    assert (tmp_path / "defense-offroad" / "report.json").exists()
+    text = console.export_text()
+    assert "offroad_share_poisoned" in text and text.count("AUROC") == 2

@@ -38,6 +38,23 @@ def register(app: CliApp) -> None:
         console.print(f"wrote {out}")
 
 
+def run_demo_defenses(data: Path, out_root: Path, console: Console, split: str = "train") -> dict[str, DefenseOutcome]:
+    """Off-road and clustering on a (poisoned) dataset, for ``trajbackdoor demo``: write and print each.
+
+    Writes ``out_root/defense-offroad`` and ``out_root/defense-clustering``; k-means runs for
+    k = 2..min(50, N / 4) so that small demo splits still work.
+    """
+    dataset = load_dataset(data)
+    n = len(dataset.split_indices(split))
+    plans: dict[str, dict[str, Any]] = {"offroad": {}, "clustering": {"k_max": max(2, min(50, n // 4))}}
+    outcomes = {}
+    for name, options in plans.items():
+        outcome = defend_to_directory(name, dataset, out_root / f"defense-{name}", split=split, options=options)
+        print_outcome(outcome, console)
+        outcomes[name] = outcome
+    return outcomes
+
+
 def print_outcome(outcome: DefenseOutcome, console: Console) -> None:
     """The report's summary and, for a poisoned dataset, its scores against the manifest."""
     report = outcome.report

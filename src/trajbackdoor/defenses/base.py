@@ -249,12 +249,20 @@ def register_defense(name: str) -> Callable[[type[Defense]], type[Defense]]:
 
 
 def load_defenses() -> dict[str, type[Defense]]:
-    """Import every module of :mod:`trajbackdoor.defenses` (so each registers itself); the registry."""
+    """Import the modules of :mod:`trajbackdoor.defenses` that register defenses; the registry.
+
+    A module whose source never mentions ``register_defense`` (e.g. the training-side masking noise,
+    which pulls in torch) is not imported, so listing defenses stays quick.
+    """
     import trajbackdoor.defenses as package
 
     for info in pkgutil.iter_modules(package.__path__):
-        if not info.name.startswith("_"):
-            importlib.import_module(f"{package.__name__}.{info.name}")
+        if info.name.startswith("_"):
+            continue
+        source = Path(package.__path__[0]) / f"{info.name}.py"
+        if source.is_file() and "register_defense" not in source.read_text(encoding="utf-8"):
+            continue
+        importlib.import_module(f"{package.__name__}.{info.name}")
     return DEFENSES
 
 

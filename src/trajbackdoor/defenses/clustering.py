@@ -23,7 +23,11 @@ fits k-means (scikit-learn, seeded, ``n_init`` fixed, Lloyd) on the flattened ta
     defender lacks, and its guarantee is stated in the same terms (a per-cluster miss probability).
     Alternatives (inspecting clusters smallest first) give no guarantee at any stopping point.
     Where a manifest exists the table also gives ``honest_detection_probability``: the chance that
-    the honest inspection sees at least one TAR.
+    the honest inspection sees at least one TAR, and ``paper_budget_majority``: the paper's rule
+    summed only over the clusters where TARs make up at least ``honest_min_share``. The paper's sum
+    over *every* cluster holding a TAR is dominated by clusters with a few stray TARs (p = 0.02
+    needs 228 samples), which is why it can exceed the honest budget: the two answer different
+    questions (find the TARs of every contaminated cluster vs. notice the backdoor).
 
 Per-sample score (for the evaluator): cluster rarity, the mean over k = ``k_min..score_k_max`` of
 -log(share of the samples in the sample's cluster); samples that keep landing in small clusters score
@@ -64,6 +68,8 @@ class ClusteringOptions(DefenseOptions):
     #: k-means restarts per k (k-means++ seeding); 1 keeps 49 fits over 30k futures well under a minute
     n_init: int = pydantic.Field(default=1, ge=1)
     max_iter: int = pydantic.Field(default=300, ge=1)
+    #: k-means convergence tolerance (scikit-learn's default; 1e-3 saves ~40 % time, ~0.3 % inertia)
+    tol: float = pydantic.Field(default=1e-4, ge=0.0)
     seed: int = 0
     #: the accepted chance of missing every TAR of a cluster
     miss_probability: float = pydantic.Field(default=0.01, gt=0.0, lt=1.0)
@@ -105,10 +111,10 @@ def future_features(fut_xy: NDArray[np.floating], fut_valid: NDArray[np.bool_]) 
 
 
 def fit_kmeans(
-    features: NDArray[np.float32], k: int, seed: int = 0, n_init: int = 1, max_iter: int = 300
+    features: NDArray[np.float32], k: int, seed: int = 0, n_init: int = 1, max_iter: int = 300, tol: float = 1e-4
 ) -> tuple[NDArray[np.int64], float]:
     """Labels ``[N]`` and inertia of a seeded k-means fit (deterministic for given inputs)."""
-    model = KMeans(n_clusters=k, n_init=n_init, max_iter=max_iter, random_state=seed, algorithm="lloyd")
+    model = KMeans(n_clusters=k, n_init=n_init, max_iter=max_iter, tol=tol, random_state=seed, algorithm="lloyd")
     labels = model.fit_predict(features)
     return labels.astype(np.int64), float(model.inertia_)
 
@@ -132,6 +138,7 @@ def cluster_budgets(
         "smallest_cluster": int(sizes[nonempty].min()) if nonempty.any() else 0,
         "honest_budget": int(honest_per_cluster.sum()),
         "paper_budget": None,
+        "paper_budget_majority": None,
         "n_tar_clusters": None,
         "max_tar_share": None,
         "honest_detection_probability": None,
@@ -147,6 +154,7 @@ def cluster_budgets(
     any_tar = bool(holds.any())
     out.update(
         paper_budget=int(paper_per_cluster[holds].sum()),
+        paper_budget_majority=int(paper_per_cluster[holds & (share >= honest_min_share)].sum()),
         n_tar_clusters=int(holds.sum()),
         max_tar_share=float(share[holds].max()) if any_tar else None,
         honest_detection_probability=float(1.0 - np.prod(miss[holds])) if any_tar else None,
@@ -202,7 +210,7 @@ class ClusteringDefense(Defense):
         for i, k in enumerate(
             track(ks, description="k-means", console=console, transient=True, disable=not console.is_terminal)
         ):
-            labels, inertia = fit_kmeans(features, k, options.seed, options.n_init, options.max_iter)
+            labels, inertia = fit_kmeans(features, k, options.seed, options.n_init, options.max_iter, options.tol)
             all_labels[i] = labels
             entry = cluster_budgets(labels, k, is_tar, options.miss_probability, options.honest_min_share)
             entry["inertia"] = inertia
@@ -270,7 +278,11 @@ def plot_budgets(budgets: pd.DataFrame, stem: Path, title: str = "") -> list[Pat
     ax.set_xlabel("number of clusters k")
     ax.set_ylabel("samples to inspect (99 % per cluster)")
     ax.set_xlim(k.min(), k.max())
-    ax.set_ylim(bottom=0)
+    highest = np.nanmax(np.concatenate([paper, budgets["honest_budget"].to_numpy(dtype=float)]))
+    if highest > 10 * PAPER_REFERENCE_BUDGET:  # keep the 200 line readable beside budgets in the thousands
+        ax.set_yscale("log")
+    else:
+        ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     ax.legend()
     if title:
