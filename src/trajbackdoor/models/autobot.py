@@ -91,6 +91,51 @@ class AutoBotConfig:
 # ------------------------------------------------------------------------------------ attention
 
 
+def dropout_mask(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Where to drop (True, probability ``p`` rounded to 1/65536): 16 random bits per element, 64 at a time.
+
+    On this CPU ``bernoulli_`` (what ``F.dropout`` uses) costs several times more and was a third of
+    a training step.
+    """
+    n = x.numel()
+    words = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device).random_(-(2**63), None)
+    return words.view(torch.int16)[:n].view(x.shape) < round(p * 65536) - 32768
+
+
+def fast_dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """Inverted dropout, the same distribution as ``F.dropout`` (see :func:`dropout_mask`)."""
+    if not training or p <= 0.0:
+        return x
+    return (x * (1.0 / (1.0 - p))).masked_fill_(dropout_mask(x, p), 0.0)
+
+
+class _ShortSoftmax(torch.autograd.Function):
+    """Softmax over a short last axis (a few keys): ATen's kernel is ~5x slower there than exp/sum."""
+
+    @staticmethod
+    def forward(ctx: Any, scores: torch.Tensor) -> torch.Tensor:
+        e = torch.exp(scores - scores.amax(-1, keepdim=True))
+        y = e.div_(e.sum(-1, keepdim=True))
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        (y,) = ctx.saved_tensors
+        return y * (grad - (grad * y).sum(-1, keepdim=True))
+
+
+def softmax_last(scores: torch.Tensor) -> torch.Tensor:
+    """Softmax over the last axis, by the faster kernel for its length on this CPU."""
+    if scores.shape[-1] <= 32:
+        return _ShortSoftmax.apply(scores)  # type: ignore[no-any-return]
+    return torch.softmax(scores, dim=-1)
+
+
+def _drop(module: nn.Dropout, x: torch.Tensor, fast: bool) -> torch.Tensor:
+    return fast_dropout(x, module.p, module.training) if fast else module(x)
+
+
 def attend(
     mha: nn.MultiheadAttention,
     query: torch.Tensor,
@@ -126,9 +171,34 @@ def attend(
         q = F.linear(query, weight[:d], bias[:d]).view(n, sq, h, hd).transpose(1, 2)
         kv = F.linear(key, weight[d:], bias[d:]).view(n, sk, 2, h, hd).permute(2, 0, 3, 1, 4)
         k, v = kv[0], kv[1]
-    mask = None if key_valid is None else key_valid[:, None, None, :]
-    dropout_p = mha.dropout if mha.training else 0.0
-    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout_p, is_causal=causal)
+    dropout = mha.dropout if mha.training else 0.0
+    if dropout > 0.0 or sk <= 32:
+        # With dropout, SDPA on CPU materialises the weights anyway (math path, bernoulli mask); over
+        # a few keys, this explicit form with a short-row softmax is faster than the fused kernel.
+        # Masks enter as an additive bias of the score GEMM; the dropout rescale goes on the output.
+        q = (q * (1.0 / math.sqrt(hd))).reshape(n * h, sq, hd)
+        k_t = k.reshape(n * h, sk, hd).transpose(1, 2)
+        if causal:
+            bias = torch.zeros(1, sq, sk, dtype=q.dtype, device=q.device).masked_fill_(
+                torch.ones(sq, sk, dtype=torch.bool, device=q.device).triu(1), float("-inf")
+            )
+            scores = torch.baddbmm(bias, q, k_t)
+        elif key_valid is not None:
+            bias = torch.zeros(n, 1, 1, sk, dtype=q.dtype, device=q.device).masked_fill_(
+                ~key_valid[:, None, None, :], float("-inf")
+            )
+            scores = torch.baddbmm(bias.expand(n, h, 1, sk).reshape(n * h, 1, sk), q, k_t)
+        else:
+            scores = torch.bmm(q, k_t)
+        weights = softmax_last(scores)
+        if dropout > 0.0:
+            weights = weights.masked_fill(dropout_mask(weights, dropout), 0.0)
+        out = torch.bmm(weights, v.reshape(n * h, sk, hd)).view(n, h, sq, hd)
+        if dropout > 0.0:
+            out = out * (1.0 / (1.0 - dropout))
+    else:
+        mask = None if key_valid is None else key_valid[:, None, None, :]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)
     return mha.out_proj(out.transpose(1, 2).reshape(n, sq, d))
 
 
@@ -149,8 +219,9 @@ class EncoderLayer(nn.Module):
     def forward(self, x: torch.Tensor, valid: torch.Tensor, fast: bool, only_first: bool = False) -> torch.Tensor:
         """x [N, S, d] -> [N, S, d], or [N, 1, d] (the first row only) with ``only_first``."""
         query = x[:, :1] if only_first else x
-        y = self.norm1(query + self.dropout1(attend(self.self_attn, query, x, valid, fast)))
-        return self.norm2(y + self.dropout2(self.linear2(self.dropout(F.relu(self.linear1(y))))))
+        y = self.norm1(query + _drop(self.dropout1, attend(self.self_attn, query, x, valid, fast), fast))
+        hidden = _drop(self.dropout, F.relu(self.linear1(y)), fast)
+        return self.norm2(y + _drop(self.dropout2, self.linear2(hidden), fast))
 
 
 class DecoderLayer(nn.Module):
@@ -174,9 +245,11 @@ class DecoderLayer(nn.Module):
         """x [B, C, T, d] (C modes), memory [B, S, d] -> [B, C, T, d]."""
         b, c, t, d = x.shape
         flat = x.reshape(b * c, t, d)
-        x = self.norm1(x + self.dropout1(attend(self.self_attn, flat, flat, None, fast, causal=True).view(b, c, t, d)))
-        x = self.norm2(x + self.dropout2(cross_attend(self.multihead_attn, x, memory, memory_valid, fast)))
-        return self.norm3(x + self.dropout3(self.linear2(self.dropout(F.relu(self.linear1(x))))))
+        attended = attend(self.self_attn, flat, flat, None, fast, causal=True).view(b, c, t, d)
+        x = self.norm1(x + _drop(self.dropout1, attended, fast))
+        x = self.norm2(x + _drop(self.dropout2, cross_attend(self.multihead_attn, x, memory, memory_valid, fast), fast))
+        hidden = _drop(self.dropout, F.relu(self.linear1(x)), fast)
+        return self.norm3(x + _drop(self.dropout3, self.linear2(hidden), fast))
 
 
 def cross_attend(
@@ -248,30 +321,41 @@ class MapEncoder(nn.Module):
             queries = query[:, None, None, :].expand(b, lanes, 1, d).reshape(b * lanes, 1, d)
             seg = attend(self.attn, queries, keys, point_valid.view(b * lanes, n_points), False).view(b, lanes, d)
         seg = self.norm1(seg)
-        return self.norm2(seg + self.mlp(seg))
+        if not fast:
+            return self.norm2(seg + self.mlp(seg))
+        linear1, _, dropout, linear2 = self.mlp
+        hidden = _drop(dropout, F.relu(linear1(seg)), True)  # type: ignore[arg-type]
+        return self.norm2(seg + linear2(hidden))
 
     def _folded_attention(self, query: torch.Tensor, points: torch.Tensor, point_valid: torch.Tensor) -> torch.Tensor:
         """The same attention, with point embedding, key and value projections folded (see module doc)."""
         d = query.shape[-1]
         h = self.attn.num_heads
         hd = d // h
-        weight, bias = self.attn.in_proj_weight, self.attn.in_proj_bias
+        weight, in_bias = self.attn.in_proj_weight, self.attn.in_proj_bias
+        bias_v = in_bias[2 * d :]
         w_embed, b_embed = self.point_embed.weight, self.point_embed.bias  # [d, 3], [d]
-        q = F.linear(query, weight[:d], bias[:d]).view(-1, h, hd)  # [B, h, hd]
+        q = F.linear(query, weight[:d], in_bias[:d]).view(-1, h, hd)  # [B, h, hd]
         key_map = (weight[d : 2 * d] @ w_embed).view(h, hd, 3)
         # The key bias and the embedding bias only add a per-(sample, head) constant to the scores.
         direction = torch.einsum("bhi,hic->bhc", q, key_map) / math.sqrt(hd)  # [B, h, 3]
-        scores = torch.einsum("blpc,bhc->blhp", points, direction)
-        scores = scores.masked_fill(~point_valid[:, :, None, :], float("-inf"))
-        weights = torch.softmax(scores, dim=-1)
-        if self.training and self.attn.dropout > 0.0:
-            weights = F.dropout(weights, p=self.attn.dropout)
-        mean_points = torch.einsum("blhp,blpc->blhc", weights, points)  # [B, L, h, 3]
-        total = weights.sum(-1, keepdim=True)  # [B, L, h, 1]: 1 without dropout
+        b, lanes, n_points, _ = points.shape
+        # Batch over (sample, segment) with contiguous [h, P] score blocks: one GEMM with the mask as bias.
+        flat_points = points.reshape(b * lanes, n_points, 3)
+        bias = torch.zeros(b * lanes, 1, n_points, dtype=points.dtype, device=points.device)
+        bias.masked_fill_(~point_valid.reshape(b * lanes, 1, n_points), float("-inf"))
+        queries = direction[:, None].expand(b, lanes, h, 3).reshape(b * lanes, h, 3)
+        scores = torch.baddbmm(bias, queries, flat_points.transpose(1, 2))  # [B*L, h, P]
+        weights = fast_dropout(torch.softmax(scores, dim=-1), self.attn.dropout, self.training)
+        mean_points = torch.bmm(weights, flat_points).view(b, lanes, h * 3)
+        total = weights.sum(-1).view(b, lanes, h)  # 1 without dropout
+        # Head i's output = value_map[i] @ mean_points[i] + value_bias[i] * total[i]; with the output
+        # projection that is one linear map of the 4h numbers per segment.
         value_map = (weight[2 * d :] @ w_embed).view(h, hd, 3)
-        value_bias = (F.linear(b_embed, weight[2 * d :], bias[2 * d :])).view(h, hd)
-        out = torch.einsum("blhc,hic->blhi", mean_points, value_map) + total * value_bias
-        return self.attn.out_proj(out.flatten(-2))
+        value_bias = F.linear(b_embed, weight[2 * d :], bias=bias_v).view(h, hd, 1)
+        per_head = torch.cat([torch.block_diag(*value_map.unbind(0)), torch.block_diag(*value_bias.unbind(0))], dim=1)
+        combined = self.attn.out_proj.weight @ per_head  # [d, 4h]
+        return F.linear(torch.cat([mean_points, total], dim=-1), combined, self.attn.out_proj.bias)
 
 
 class AutoBotEgo(nn.Module):
@@ -311,9 +395,7 @@ class AutoBotEgo(nn.Module):
     def embed(self, batch: Batch) -> torch.Tensor:
         """The target's context vector [B, d]: its encoding at the present frame."""
         hist_xy, hist_valid, _, _ = self._checked_inputs(batch)
-        with self._autocast():
-            history = self._encode_agents(hist_xy, hist_valid)
-        return history[:, -1].float()
+        return self._encode_agents(hist_xy, hist_valid)[:, -1].float()
 
     def loss(self, prediction: Prediction, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         c = self.config
@@ -329,8 +411,16 @@ class AutoBotEgo(nn.Module):
     # ------------------------------------------------------------------ internals
 
     def _autocast(self) -> torch.autocast:
-        enabled = self.config.fast and self.config.bf16
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self._low_precision)
+
+    @property
+    def _low_precision(self) -> bool:
+        return self.config.fast and self.config.bf16
+
+    @property
+    def _body_dtype(self) -> torch.dtype:
+        """Activations of the transformer layers: bf16 on the fast path (halves memory traffic)."""
+        return torch.bfloat16 if self._low_precision else torch.float32
 
     def _forward_tensors(
         self, hist_xy: torch.Tensor, hist_valid: torch.Tensor, lane_xy: torch.Tensor, lane_valid: torch.Tensor
@@ -338,9 +428,7 @@ class AutoBotEgo(nn.Module):
         c = self.config
         fast = c.fast
         b = hist_xy.shape[0]
-        with self._autocast():
-            history = self._encode_agents(hist_xy, hist_valid)  # [B, H, d]
-        history = history.float()
+        history = self._encode_agents(hist_xy, hist_valid)  # [B, H, d], body dtype
         history_valid = hist_valid[:, 0]
 
         points = lane_features(lane_xy, lane_valid)
@@ -350,16 +438,17 @@ class AutoBotEgo(nn.Module):
         has_map = segment_valid.any(-1)  # [B]
         segment_valid = segment_valid.clone()
         segment_valid[:, 0] |= ~has_map
-        map_gate = has_map.to(history.dtype)[:, None, None]
-        segments = self.map_encoder(history[:, -1], points, point_valid, fast)  # [B, L, d]
+        map_gate = has_map.to(self._body_dtype)[:, None, None]
+        # The map fold works on raw coordinates: fp32.
+        segments = self.map_encoder(history[:, -1].float(), points, point_valid, fast).to(self._body_dtype)
 
         with self._autocast():
-            x = self.queries[None].expand(b, -1, -1, -1)  # [B, C, T, d]
+            x = self.queries[None].to(self._body_dtype).expand(b, -1, -1, -1)  # [B, C, T, d]
             for index, layer in enumerate(self.decoder):
                 if index == 1:
                     x = x + map_gate[..., None] * cross_attend(self.map_attn, x, segments, segment_valid, fast)
                 x = layer(x, history, history_valid, fast)
-            seeds = self.mode_seeds[None].expand(b, -1, -1)  # [B, C, d]
+            seeds = self.mode_seeds[None].to(self._body_dtype).expand(b, -1, -1)  # [B, C, d]
             modes = attend(self.mode_attn, seeds, history, history_valid, fast)
             modes = modes + map_gate * attend(self.mode_map_attn, modes, segments, segment_valid, fast)
         out = self.output_head(x.float())  # fp32: positions are tens of metres
@@ -370,11 +459,14 @@ class AutoBotEgo(nn.Module):
         return xy, scale, rho, torch.softmax(logits, dim=-1)
 
     def _encode_agents(self, hist_xy: torch.Tensor, hist_valid: torch.Tensor) -> torch.Tensor:
-        """The target's encoded history [B, H, d]."""
+        """The target's encoded history [B, H, d] (in the body dtype)."""
+        x = self.agent_embed(hist_xy).to(self._body_dtype)  # fp32 on raw coordinates, then the body dtype
+        with self._autocast():
+            return self._encoder_layers(x, hist_valid)
+
+    def _encoder_layers(self, x: torch.Tensor, hist_valid: torch.Tensor) -> torch.Tensor:
         c = self.config
-        b, a, h, _ = hist_xy.shape
-        x = self.agent_embed(hist_xy)  # [B, A, H, d]
-        d = x.shape[-1]
+        b, a, h, d = x.shape
         # Never a row without a valid key: an absent agent attends to its own (zeroed) frames, and a
         # frame where nobody is valid attends to the target slot; neither reaches the target's output.
         temporal_valid = (hist_valid | ~hist_valid.any(-1, keepdim=True)).reshape(b * a, h)
