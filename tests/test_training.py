@@ -19,7 +19,7 @@ from trajbackdoor.data.torch_data import BatchSampler
 from trajbackdoor.errors import DataError, ModelError
 from trajbackdoor.evaluation import evaluate_run
 from trajbackdoor.models.base import MODELS
-from trajbackdoor.training import TrainConfig, load_run, predict, resume_run, train
+from trajbackdoor.training import TrainConfig, import_models, load_run, predict, resume_run, train
 
 QUICK = {"batch_size": 32, "limit_train_samples": 96, "limit_val_samples": 64, "progress": False}
 
@@ -136,9 +136,7 @@ def test_shuffling_depends_on_seed_and_epoch_only() -> None:
 
 
 def test_constant_velocity_baseline_runs_through_train_and_evaluate(sumo_tiny: Dataset, tmp_path: Path) -> None:
-    from trajbackdoor.training import _import_models
-
-    _import_models()
+    import_models()
     if "constant-velocity" not in MODELS:
         pytest.skip("the constant-velocity baseline is not registered")
     run = train(TrainConfig(data=sumo_tiny.path, out=tmp_path / "cv", model="constant-velocity", **QUICK))

@@ -174,7 +174,7 @@ def model_kwargs(config: TrainConfig, shapes: Mapping[str, int]) -> dict[str, An
     candidates: dict[str, Any] = {"preset": config.preset, "modes": config.modes, **shapes, **config.model_options}
     parameters = inspect.signature(MODELS[config.model]).parameters
     if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
-        # a factory with **overrides accepts anything; still drop what it cannot mean
+        # a factory with **kwargs takes every keyword and ignores those it does not use
         return candidates
     unknown = sorted(set(config.model_options) - set(parameters))
     if unknown:
@@ -183,7 +183,7 @@ def model_kwargs(config: TrainConfig, shapes: Mapping[str, int]) -> dict[str, An
 
 
 def build_model(name: str, kwargs: Mapping[str, Any]) -> torch.nn.Module:
-    _import_models()
+    import_models()
     if name not in MODELS:
         raise ConfigError(f"unknown model {name!r}; choose one of {sorted(MODELS)}")
     model = MODELS[name](**kwargs)
@@ -192,7 +192,7 @@ def build_model(name: str, kwargs: Mapping[str, Any]) -> torch.nn.Module:
     return model
 
 
-def _import_models() -> None:
+def import_models() -> None:
     """Import the model modules so that their ``register_model`` decorators have run."""
     import importlib
     import pkgutil
@@ -492,7 +492,7 @@ def train(config: TrainConfig, resume: bool = False, callbacks: Sequence[L.Callb
     ``last.ckpt`` with the saved config (only :data:`RUNTIME_FIELDS` may differ, e.g. more epochs).
     ``callbacks`` are extra Lightning callbacks (tests use one to interrupt a run).
     """
-    _import_models()
+    import_models()
     run_dir = Path(config.out).resolve()
     if resume:
         config = _resumed_config(run_dir, config)
