@@ -47,7 +47,7 @@ class WalkResult:
     reached: NDArray[np.bool_]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class LaneSegments:
     """Lanes cut into pieces of ``points`` evenly spaced points (global coordinates)."""
 
@@ -57,6 +57,15 @@ class LaneSegments:
 
     def __len__(self) -> int:
         return len(self.xy)
+
+    @functools.cached_property
+    def x_padded(self) -> NDArray[np.float64]:
+        """x of every point, +inf where invalid (so distance minima skip padding)."""
+        return np.where(self.valid, self.xy[..., 0], np.inf)
+
+    @functools.cached_property
+    def y_padded(self) -> NDArray[np.float64]:
+        return np.where(self.valid, self.xy[..., 1], np.inf)
 
 
 @dataclass(frozen=True, eq=False)
@@ -459,32 +468,69 @@ class RoadMap:
         return self._cache[key]  # type: ignore[return-value]
 
     def nearest_segments(
-        self, origin_xy: NDArray[np.floating], count: int, points_per_segment: int, spacing_m: float
+        self,
+        origin_xy: NDArray[np.floating],
+        count: int,
+        points_per_segment: int,
+        spacing_m: float,
+        chunk_size: int = 2048,
     ) -> NDArray[np.int64]:
-        """Indices ``[N, count]`` of the segments nearest each origin ``[N, 2]``, nearest first; -1 pads."""
+        """Indices ``[N, count]`` of the segments nearest each origin ``[N, 2]``, nearest first; -1 pads.
+
+        The distance of a segment is the distance to its nearest point; ties go to the lower
+        segment index. Candidates come from a tree over segment centres; a row whose candidates
+        cannot be proven to hold the ``count`` nearest (by the bounding-circle bound) is widened
+        to every segment, so the answer is exact.
+        """
         origin_xy = np.atleast_2d(np.asarray(origin_xy, dtype=np.float64))
         segs = self.segments(points_per_segment, spacing_m)
         n = len(origin_xy)
         out = np.full((n, count), -1, dtype=np.int64)
         if len(segs) == 0 or n == 0:
             return out
-        tree_key = f"segtree-{points_per_segment}-{spacing_m}"
+        tree_key = f"centretree-{points_per_segment}-{spacing_m}"
         if tree_key not in self._cache:
-            # a tree over every valid point, mapping back to its segment
-            flat_valid = segs.valid.reshape(-1)
-            point_seg = np.repeat(np.arange(len(segs)), points_per_segment)[flat_valid]
-            self._cache[tree_key] = (cKDTree(segs.xy.reshape(-1, 2)[flat_valid]), point_seg)
-        tree: cKDTree
-        tree, point_seg = self._cache[tree_key]  # type: ignore[misc]
-        k = min(len(point_seg), count * points_per_segment)
-        dist, idx = tree.query(origin_xy, k=k)
-        dist = dist.reshape(n, k)
-        seg_of = point_seg[idx.reshape(n, k)]
-        for row in range(n):  # unique segments in order of first (nearest) appearance
-            _, first = np.unique(seg_of[row], return_index=True)
-            order = np.sort(first)[:count]
-            out[row, : len(order)] = seg_of[row][order]
+            n_valid = segs.valid.sum(axis=1, keepdims=True)
+            centre = (segs.xy * segs.valid[..., None]).sum(axis=1) / n_valid
+            spread = np.where(segs.valid, np.linalg.norm(segs.xy - centre[:, None], axis=-1), 0.0)
+            self._cache[tree_key] = (cKDTree(centre), float(spread.max()))
+        centre_tree: cKDTree
+        centre_tree, max_radius_m = self._cache[tree_key]  # type: ignore[misc]
+        n_segments = len(segs)
+        n_candidates = min(n_segments, 2 * count + 16)
+        for start in range(0, n, chunk_size):
+            origins = origin_xy[start : start + chunk_size]
+            centre_dist, candidates = centre_tree.query(origins, k=n_candidates)
+            centre_dist = centre_dist.reshape(len(origins), n_candidates)
+            candidates = candidates.reshape(len(origins), n_candidates)
+            chosen, kth_dist = _nearest_among(segs, origins, candidates, count)
+            proven = (n_candidates == n_segments) | (centre_dist[:, -1] - max_radius_m >= kth_dist)
+            if not proven.all():
+                widen = np.flatnonzero(~proven)
+                every = np.broadcast_to(np.arange(n_segments), (len(widen), n_segments))
+                chosen[widen], _ = _nearest_among(segs, origins[widen], every, count)
+            out[start : start + len(origins), : chosen.shape[1]] = chosen
         return out
+
+
+def _nearest_among(
+    segs: LaneSegments, origins: NDArray[np.float64], candidates: NDArray[np.int64], count: int
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The ``count`` nearest of each row's candidate segments (-1 pads) and the count-th distance."""
+    # squared distances to every candidate point, invalid points at +inf: [n, c, P]
+    dx = segs.x_padded[candidates] - origins[:, 0, None, None]
+    dy = segs.y_padded[candidates] - origins[:, 1, None, None]
+    distance = np.sqrt((dx * dx + dy * dy).min(axis=-1))  # [n, c]
+    # ties by segment index: sort candidates by index first, then stably by distance
+    by_index = np.argsort(candidates, axis=1, kind="stable")
+    candidates = np.take_along_axis(candidates, by_index, axis=1)
+    distance = np.take_along_axis(distance, by_index, axis=1)
+    order = np.argsort(distance, axis=1, kind="stable")[:, :count]
+    chosen = np.take_along_axis(candidates, order, axis=1)
+    chosen_dist = np.take_along_axis(distance, order, axis=1)
+    chosen = np.where(np.isfinite(chosen_dist), chosen, -1)
+    kth = chosen_dist[:, -1] if chosen_dist.shape[1] == count else np.full(len(origins), np.inf)
+    return chosen, kth
 
 
 def _to_csr(lists: Sequence[Sequence[int]]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
