@@ -482,9 +482,9 @@ class RoadMap:
         cannot be proven to hold the ``count`` nearest (by the bounding-circle bound) is widened
         to every segment, so the answer is exact.
         """
-        origin_xy = np.atleast_2d(np.asarray(origin_xy, dtype=np.float64))
+        origins_all: NDArray[np.float64] = np.atleast_2d(np.asarray(origin_xy, dtype=np.float64))
         segs = self.segments(points_per_segment, spacing_m)
-        n = len(origin_xy)
+        n = len(origins_all)
         out = np.full((n, count), -1, dtype=np.int64)
         if len(segs) == 0 or n == 0:
             return out
@@ -495,11 +495,12 @@ class RoadMap:
             spread = np.where(segs.valid, np.linalg.norm(segs.xy - centre[:, None], axis=-1), 0.0)
             self._cache[tree_key] = (cKDTree(centre), float(spread.max()))
         centre_tree: cKDTree
+        max_radius_m: float
         centre_tree, max_radius_m = self._cache[tree_key]  # type: ignore[misc]
         n_segments = len(segs)
         n_candidates = min(n_segments, 2 * count + 16)
         for start in range(0, n, chunk_size):
-            origins = origin_xy[start : start + chunk_size]
+            origins = origins_all[start : start + chunk_size]
             centre_dist, candidates = centre_tree.query(origins, k=n_candidates)
             centre_dist = centre_dist.reshape(len(origins), n_candidates)
             candidates = candidates.reshape(len(origins), n_candidates)
