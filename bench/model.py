@@ -13,6 +13,7 @@ counted), so the fast path, which does less work for the same function, counts f
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable
 
@@ -30,19 +31,27 @@ def count_flops(step: Callable[[], None]) -> int:
     return int(counter.get_total_flops())
 
 
-def best_rate(step: Callable[[], None], batch_size: int, warmup: int, steps: int, repeats: int) -> float:
+def best_rates(
+    step: Callable[[], None], batch_size: int, warmup: int, steps: int, repeats: int, threads: int
+) -> tuple[float, float]:
+    """Best wall-clock samples/s, and best samples per (process CPU second / threads).
+
+    The second figure is what the threads would deliver if they had their cores to themselves; on a
+    machine shared with other jobs it is the steadier of the two.
+    """
     for _ in range(warmup):
         step()
-    best = 0.0
+    best_wall, best_cpu = 0.0, 0.0
     for _ in range(repeats):
-        start = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         for _ in range(steps):
             step()
-        best = max(best, batch_size * steps / (time.perf_counter() - start))
-    return best
+        best_wall = max(best_wall, batch_size * steps / (time.perf_counter() - wall))
+        best_cpu = max(best_cpu, batch_size * steps * threads / (time.process_time() - cpu))
+    return best_wall, best_cpu
 
 
-def bench(model: AutoBotEgo, label: str, args: argparse.Namespace) -> None:
+def bench(model: AutoBotEgo, label: str, args: argparse.Namespace) -> dict[str, float]:
     c = model.config
     batch = plausible_batch(
         args.batch,
@@ -73,15 +82,19 @@ def bench(model: AutoBotEgo, label: str, args: argparse.Namespace) -> None:
         model.eval()
         model(batch)
 
+    rates: dict[str, float] = {}
     for name, step, counted in (("train", train_step, train_step), ("infer", infer_step, infer_counted)):
-        rate = best_rate(step, args.batch, args.warmup, args.steps, args.repeats)
+        rate, cpu_rate = best_rates(step, args.batch, args.warmup, args.steps, args.repeats, args.threads)
         flops = count_flops(counted) / args.batch
+        rates[name] = cpu_rate
         print(
             f"{label:<5} {name:<5} preset={args.preset} batch={args.batch} modes={c.modes}: "
-            f"{rate:7.1f} samples/s  {flops / 1e6:7.1f} MFLOP/sample  {rate * flops / 1e9:6.1f} GFLOP/s "
+            f"{rate:7.1f} samples/s  {flops / 1e6:7.1f} MFLOP/sample  {rate * flops / 1e9:6.1f} GFLOP/s  "
+            f"[cpu-time: {cpu_rate:7.1f} samples/s, {cpu_rate * flops / 1e9:6.1f} GFLOP/s] "
             f"(best of {args.repeats} x {args.steps} steps)",
             flush=True,
         )
+    return rates
 
 
 def main() -> None:
@@ -102,11 +115,14 @@ def main() -> None:
     fast = build_autobot(args.preset, modes=args.modes, fast=True, bf16=not args.no_bf16, compile=args.compile)
     n_params = sum(p.numel() for p in fast.parameters())
     print(f"AutoBot-Ego preset={args.preset} modes={args.modes}: {n_params:,} parameters, {args.threads} threads")
+    print(f"load average before: {os.getloadavg()[0]:.1f} (other jobs on these cores make wall-clock figures noisy)")
+    fast_rates = bench(fast, "fast", args)
     if args.plain:
         plain = build_autobot(args.preset, modes=args.modes, fast=False)
         plain.load_state_dict(fast.state_dict())
-        bench(plain, "plain", args)
-    bench(fast, "fast", args)
+        plain_rates = bench(plain, "plain", args)
+        ratios = ", ".join(f"{k} {fast_rates[k] / plain_rates[k]:.1f}x" for k in fast_rates)
+        print(f"speed-up fast / plain (cpu-time figures): {ratios}")
 
 
 if __name__ == "__main__":

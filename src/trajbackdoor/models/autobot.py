@@ -128,7 +128,7 @@ class _ShortSoftmax(torch.autograd.Function):
 def softmax_last(scores: torch.Tensor) -> torch.Tensor:
     """Softmax over the last axis, by the faster kernel for its length on this CPU."""
     if scores.shape[-1] <= 32:
-        return _ShortSoftmax.apply(scores)  # type: ignore[no-any-return]
+        return _ShortSoftmax.apply(scores)
     return torch.softmax(scores, dim=-1)
 
 
@@ -179,15 +179,15 @@ def attend(
         q = (q * (1.0 / math.sqrt(hd))).reshape(n * h, sq, hd)
         k_t = k.reshape(n * h, sk, hd).transpose(1, 2)
         if causal:
-            bias = torch.zeros(1, sq, sk, dtype=q.dtype, device=q.device).masked_fill_(
+            causal_bias = torch.zeros(1, sq, sk, dtype=q.dtype, device=q.device).masked_fill_(
                 torch.ones(sq, sk, dtype=torch.bool, device=q.device).triu(1), float("-inf")
             )
-            scores = torch.baddbmm(bias, q, k_t)
+            scores = torch.baddbmm(causal_bias, q, k_t)
         elif key_valid is not None:
-            bias = torch.zeros(n, 1, 1, sk, dtype=q.dtype, device=q.device).masked_fill_(
+            key_bias = torch.zeros(n, 1, 1, sk, dtype=q.dtype, device=q.device).masked_fill_(
                 ~key_valid[:, None, None, :], float("-inf")
             )
-            scores = torch.baddbmm(bias.expand(n, h, 1, sk).reshape(n * h, 1, sk), q, k_t)
+            scores = torch.baddbmm(key_bias.expand(n, h, 1, sk).reshape(n * h, 1, sk), q, k_t)
         else:
             scores = torch.bmm(q, k_t)
         weights = softmax_last(scores)
@@ -218,7 +218,8 @@ class EncoderLayer(nn.Module):
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor, fast: bool, only_first: bool = False) -> torch.Tensor:
         """x [N, S, d] -> [N, S, d], or [N, 1, d] (the first row only) with ``only_first``."""
-        query = x[:, :1] if only_first else x
+        query = x[:, :1].contiguous() if only_first else x  # contiguous: a strided 3-D input makes F.linear
+        # expand its weight per batch row
         y = self.norm1(query + _drop(self.dropout1, attend(self.self_attn, query, x, valid, fast), fast))
         hidden = _drop(self.dropout, F.relu(self.linear1(y)), fast)
         return self.norm2(y + _drop(self.dropout2, self.linear2(hidden), fast))
@@ -242,14 +243,44 @@ class DecoderLayer(nn.Module):
         self.dropout3 = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, memory_valid: torch.Tensor, fast: bool) -> torch.Tensor:
-        """x [B, C, T, d] (C modes), memory [B, S, d] -> [B, C, T, d]."""
+        """x [B, C, T, d] (C modes), memory [B, S, d] -> [B, C, T, d].
+
+        On the fast path x may be [1, C, T, d], the same for every sample (the learned queries): the
+        self-attention is then computed once and only its dropout differs per sample.
+        """
         b, c, t, d = x.shape
-        flat = x.reshape(b * c, t, d)
-        attended = attend(self.self_attn, flat, flat, None, fast, causal=True).view(b, c, t, d)
-        x = self.norm1(x + _drop(self.dropout1, attended, fast))
+        if b == 1 and memory.shape[0] > 1:
+            x = self._shared_self_attention(x[0], memory.shape[0])
+        else:
+            flat = x.reshape(b * c, t, d)
+            attended = attend(self.self_attn, flat, flat, None, fast, causal=True).view(b, c, t, d)
+            x = self.norm1(x + _drop(self.dropout1, attended, fast))
+        if x.shape[0] != memory.shape[0]:
+            x = x.expand(memory.shape[0], -1, -1, -1).contiguous()
         x = self.norm2(x + _drop(self.dropout2, cross_attend(self.multihead_attn, x, memory, memory_valid, fast), fast))
         hidden = _drop(self.dropout, F.relu(self.linear1(x)), fast)
         return self.norm3(x + _drop(self.dropout3, self.linear2(hidden), fast))
+
+    def _shared_self_attention(self, x: torch.Tensor, batch_size: int) -> torch.Tensor:
+        """norm1(x + dropout(self-attention(x))) for x [C, T, d] shared by ``batch_size`` samples."""
+        mha = self.self_attn
+        c, t, d = x.shape
+        h = mha.num_heads
+        hd = d // h
+        qkv = F.linear(x, mha.in_proj_weight, mha.in_proj_bias).view(c, t, 3, h, hd).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv[0] * (1.0 / math.sqrt(hd)), qkv[1], qkv[2]  # [C, h, T, hd]
+        causal = torch.ones(t, t, dtype=torch.bool, device=x.device).triu(1)
+        weights = softmax_last((q @ k.transpose(-1, -2)).masked_fill(causal, float("-inf")))  # [C, h, T, T]
+        p = mha.dropout if mha.training else 0.0
+        if p > 0.0:
+            shape = (batch_size, *weights.shape)
+            drop = dropout_mask(torch.empty(shape, dtype=torch.bool, device=x.device), p)
+            per_sample = torch.where(drop, 0.0, weights[None])
+            out = (per_sample @ v[None]) * (1.0 / (1.0 - p))  # [B, C, h, T, hd]
+        else:
+            out = (weights @ v)[None]
+        attended = mha.out_proj(out.transpose(-3, -2).reshape(out.shape[0], c, t, d))
+        return self.norm1(x[None] + fast_dropout(attended, self.dropout1.p, self.training))
 
 
 def cross_attend(
@@ -362,6 +393,7 @@ class AutoBotEgo(nn.Module):
     """AutoBot-Ego behind the uniform interface: ``forward(batch) -> Prediction``, ``embed``, ``loss``."""
 
     trainable = True
+    position_encoding: torch.Tensor
 
     def __init__(self, config: AutoBotConfig):
         super().__init__()
@@ -443,12 +475,15 @@ class AutoBotEgo(nn.Module):
         segments = self.map_encoder(history[:, -1].float(), points, point_valid, fast).to(self._body_dtype)
 
         with self._autocast():
-            x = self.queries[None].to(self._body_dtype).expand(b, -1, -1, -1)  # [B, C, T, d]
+            # [B, C, T, d] on the plain path; [1, C, T, d] (shared by the batch) on the fast one
+            x = self.queries[None].to(self._body_dtype)
+            if not fast:
+                x = x.expand(b, -1, -1, -1)
             for index, layer in enumerate(self.decoder):
                 if index == 1:
                     x = x + map_gate[..., None] * cross_attend(self.map_attn, x, segments, segment_valid, fast)
                 x = layer(x, history, history_valid, fast)
-            seeds = self.mode_seeds[None].to(self._body_dtype).expand(b, -1, -1)  # [B, C, d]
+            seeds = self.mode_seeds[None].to(self._body_dtype).expand(b, -1, -1).contiguous()  # [B, C, d]
             modes = attend(self.mode_attn, seeds, history, history_valid, fast)
             modes = modes + map_gate * attend(self.mode_map_attn, modes, segments, segment_valid, fast)
         out = self.output_head(x.float())  # fp32: positions are tens of metres
