@@ -162,7 +162,9 @@ def test_ray_grid_equals_a_local_grid_killed_and_resumed(
     after = _done_nodes(out / "_cache")
     assert all(after[name] == mtime for name, mtime in before.items()), "a finished node was redone"
     assert not list((out / "_cache").glob("*/.*.tmp-*")), "a killed worker's temporary directory was left"
-    pd.testing.assert_frame_equal(_comparable(load_results_table(out)), _comparable(table_ray), check_exact=True)
+    table_local = _comparable(load_results_table(out))
+    assert set(table_local.columns) == set(_comparable(table_ray).columns)
+    pd.testing.assert_frame_equal(table_local[_comparable(table_ray).columns], _comparable(table_ray), check_exact=True)
 
     # a third invocation finds every run done and runs nothing
     third = cli([*CLI_ARGS, "--out", str(out)], stdout=(tmp_path / "third.log").open("wb"))

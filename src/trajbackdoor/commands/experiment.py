@@ -19,13 +19,16 @@ def register(app: CliApp) -> None:
         recipe: str = typer.Argument(..., help="Experiment name (see `trajbackdoor experiment list`)."),
         scale: str = typer.Option("demo", "--scale", help="tiny (tests), demo (2 cores, hours) or paper (GPUs)."),
         out: Path = typer.Option(Path("results"), "--out", help="Results directory (created; reused to resume)."),
-        executor: str = typer.Option("local", "--executor", help="local (processes) or ray."),
+        executor: str = typer.Option("local", "--executor", help="local (processes), ray, or inprocess (debugging)."),
         jobs: int | None = typer.Option(
             None, "--jobs", min=1, help="Parallel nodes (local: processes, default 1; ray: CPUs of a local instance)."
         ),
         threads: int | None = typer.Option(None, "--threads", min=1, help="Torch threads per node."),
         address: str | None = typer.Option(None, "--address", help="Ray cluster address (default: a local instance)."),
         only: list[str] = typer.Option([], "--only", help="Run only runs with AXIS=VALUE (repeatable)."),
+        gpus_per_train: float = typer.Option(
+            0.0, "--gpus-per-train", min=0.0, help="Ray: GPUs each training node asks for (paper scale: 1)."
+        ),
     ) -> None:
         """Run every run of RECIPE that has no result yet under OUT; a killed grid resumes where it stopped."""
         from trajbackdoor.experiments.recipes import parse_only
@@ -42,6 +45,7 @@ def register(app: CliApp) -> None:
             address=address,
             console=console,
             only=parse_only(only),
+            gpus_per_train=gpus_per_train,
         )
         out_console = Console()
         out_console.print(

@@ -7,6 +7,11 @@ so the runner schedules the DAG the same way whatever runs it. Executors are loo
 With Ray on a cluster, ``--out`` must be a directory every node of the cluster sees (a shared file
 system): nodes read their dependencies' outputs from the cache and write their own there. Each task
 asks Ray for ``cpus_per_task`` CPUs and pins torch to as many threads.
+
+Nodes of the kinds in :data:`~trajbackdoor.experiments.tasks.ISOLATED_KINDS` (training) run in
+a fresh Python process each, started by the worker (see :func:`trajbackdoor.experiments.tasks.execute`),
+so that a resumed grid reproduces an uninterrupted one. The ``inprocess`` executor runs everything in
+the calling process (for debugging); its results may depend on the order of the nodes.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol
 
 from trajbackdoor.errors import ConfigError
-from trajbackdoor.experiments.tasks import NodeSpec, execute_node
+from trajbackdoor.experiments.tasks import NodeSpec, execute, execute_node
 
 
 class Executor(Protocol):
@@ -36,7 +41,7 @@ class Executor(Protocol):
 
 
 class InProcessExecutor:
-    """Runs each node in the calling process, one at a time (``--jobs 1``; easiest to debug)."""
+    """Runs each node in the calling process, one at a time (``--executor inprocess``; easiest to debug)."""
 
     name = "inprocess"
 
@@ -60,7 +65,7 @@ class InProcessExecutor:
 
 
 class LocalExecutor:
-    """A pool of ``jobs`` worker processes (spawned, so no forked torch state)."""
+    """A pool of ``jobs`` spawned worker processes (no forked torch state)."""
 
     name = "local"
 
@@ -80,12 +85,12 @@ class LocalExecutor:
 
     def submit(self, spec: NodeSpec, cache: str) -> Future[dict[str, Any]]:
         try:
-            return self._pool.submit(execute_node, spec, cache, self.threads)
+            return self._pool.submit(execute, spec, cache, self.threads)
         except BrokenProcessPool:
             # a worker died (killed, out of memory): its nodes failed; the others go on in a new pool
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = self._new_pool()
-            return self._pool.submit(execute_node, spec, cache, self.threads)
+            return self._pool.submit(execute, spec, cache, self.threads)
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
@@ -96,7 +101,9 @@ class RayExecutor:
 
     name = "ray"
 
-    def __init__(self, address: str | None = None, num_cpus: int | None = None, cpus_per_task: int = 1):
+    def __init__(
+        self, address: str | None = None, num_cpus: int | None = None, cpus_per_task: int = 1, gpus_per_train: float = 0
+    ):
         try:
             import ray
         except ImportError as exc:
@@ -110,7 +117,9 @@ class RayExecutor:
                 ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
             self._started = True
         self.cpus_per_task = cpus_per_task
-        self._remote = ray.remote(num_cpus=cpus_per_task, max_retries=0)(execute_node)
+        self._remote = ray.remote(num_cpus=cpus_per_task, max_retries=0)(execute)
+        # training nodes may ask for a GPU (the paper scale); the others run on CPUs
+        self._remote_train = ray.remote(num_cpus=cpus_per_task, num_gpus=gpus_per_train, max_retries=0)(execute)
         total = int(ray.cluster_resources().get("CPU", 1))
         self._slots = max(1, total // cpus_per_task)
 
@@ -119,7 +128,8 @@ class RayExecutor:
         return self._slots
 
     def submit(self, spec: NodeSpec, cache: str) -> Future[dict[str, Any]]:
-        future: Future[dict[str, Any]] = self._remote.remote(spec, cache, self.cpus_per_task).future()
+        remote = self._remote_train if spec.kind == "train" else self._remote
+        future: Future[dict[str, Any]] = remote.remote(spec, cache, self.cpus_per_task).future()
         return future
 
     def close(self) -> None:
@@ -131,15 +141,23 @@ ExecutorFactory = Callable[..., Executor]
 
 
 def _local(jobs: int = 1, threads: int | None = None, **_: Any) -> Executor:
-    return InProcessExecutor(threads) if jobs == 1 else LocalExecutor(jobs, threads)
+    return LocalExecutor(jobs, threads)
 
 
-def _ray(address: str | None = None, jobs: int | None = None, threads: int | None = None, **_: Any) -> Executor:
-    return RayExecutor(address=address, num_cpus=jobs if not address else None, cpus_per_task=threads or 1)
+def _inprocess(threads: int | None = None, **_: Any) -> Executor:
+    return InProcessExecutor(threads)
 
 
-#: name -> factory(jobs=..., threads=..., address=...) -> Executor
-EXECUTORS: dict[str, ExecutorFactory] = {"local": _local, "ray": _ray}
+def _ray(
+    address: str | None = None, jobs: int | None = None, threads: int | None = None, gpus: float = 0, **_: Any
+) -> Executor:
+    return RayExecutor(
+        address=address, num_cpus=jobs if not address else None, cpus_per_task=threads or 1, gpus_per_train=gpus
+    )
+
+
+#: name -> factory(jobs=..., threads=..., address=..., gpus=...) -> Executor
+EXECUTORS: dict[str, ExecutorFactory] = {"local": _local, "ray": _ray, "inprocess": _inprocess}
 
 
 def make_executor(name: str, **options: Any) -> Executor:

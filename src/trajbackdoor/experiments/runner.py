@@ -236,16 +236,15 @@ def run_recipe(
     progress: bool = True,
     console: Console | None = None,
     only: Mapping[str, str] | None = None,
+    gpus_per_train: float = 0,
 ) -> GridSummary:
     """Expand recipe ``name`` at ``scale`` (runs filtered by ``only``) and run it under ``out``."""
     runs = filter_runs(expand_recipe(name, scale), only or {})
     if not runs:
         raise ConfigError(f"experiment {name!r}: no run matches --only {dict(only or {})}")
-    options: dict[str, Any] = {"threads": threads, "address": address}
+    options: dict[str, Any] = {"threads": threads, "address": address, "jobs": jobs, "gpus": gpus_per_train}
     if executor == "local":
         options["jobs"] = jobs or 1
-    else:
-        options["jobs"] = jobs
     runner = make_executor(executor, **options)
     try:
         return run_grid(runs, out, runner, progress=progress, console=console)

@@ -22,15 +22,18 @@ import json
 import os
 import shutil
 import socket
+import subprocess
+import sys
+import tempfile
 import time
 import traceback
 import uuid
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from trajbackdoor.errors import ConfigError
+from trajbackdoor.errors import ConfigError, TrajBackdoorError
 
 NODE_FILE = "node.json"
 
@@ -225,6 +228,61 @@ def execute_node(spec: NodeSpec, cache: str, threads: int = 1) -> dict[str, Any]
         raise
 
 
+#: Node kinds run in a fresh Python process each (see :func:`execute`).
+ISOLATED_KINDS = frozenset({"train"})
+
+
+class NodeFailed(TrajBackdoorError):
+    """A node run in its own process failed; carries the child's traceback."""
+
+    def __init__(self, message: str, child_traceback: str = ""):
+        super().__init__(message)
+        self.child_traceback = child_traceback
+
+
+def execute(spec: NodeSpec, cache: str, threads: int = 1) -> dict[str, Any]:
+    """Run a node the way the executors do: kinds in :data:`ISOLATED_KINDS` in a fresh process.
+
+    Why: measured here, a model trained in a process that did other work before (built a dataset,
+    trained another model) differs slightly (~1e-3 in its weights) from one trained in a fresh
+    process, so a resumed grid, whose processes see other histories, would not reproduce an
+    uninterrupted one. A fresh interpreter per training node makes the result a function of the
+    node's config alone (on a given machine and library versions).
+    """
+    if spec.kind not in ISOLATED_KINDS or node_done(Path(cache), spec.kind, spec.key):
+        return execute_node(spec, cache, threads)
+    payload = json.dumps({"spec": asdict(spec), "cache": str(cache), "threads": threads})
+    with tempfile.TemporaryDirectory(prefix="trajbackdoor-node-") as tmp:
+        error_file = Path(tmp) / "error.json"
+        result = subprocess.run(
+            [sys.executable, "-m", "trajbackdoor.experiments.tasks", str(error_file)],
+            input=payload,
+            text=True,
+            capture_output=True,
+            check=False,
+        )
+        if result.returncode != 0:
+            if error_file.exists():
+                info = json.loads(error_file.read_text())
+                raise NodeFailed(info["error"], info.get("traceback", ""))
+            tail = " | ".join(result.stderr.strip().splitlines()[-5:])
+            raise NodeFailed(f"node process for {spec.kind}/{spec.key} exited with status {result.returncode}: {tail}")
+    return read_node(Path(cache), spec.kind, spec.key)
+
+
+def _main(argv: list[str]) -> int:
+    """Child side of :func:`execute`: a node spec as JSON on stdin; errors go to the file ``argv[0]``."""
+    values = json.loads(sys.stdin.read())
+    raw = values["spec"]
+    spec = NodeSpec(raw["kind"], raw["key"], raw["config"], {k: (v[0], v[1]) for k, v in raw["deps"].items()})
+    try:
+        execute_node(spec, values["cache"], int(values["threads"]))
+    except Exception as exc:
+        Path(argv[0]).write_text(json.dumps(error_record(exc)))
+        return 1
+    return 0
+
+
 def _limit_threads(threads: int) -> None:
     """Pin intra-op threads, so that results do not depend on how many jobs share the machine."""
     os.environ["OMP_NUM_THREADS"] = str(threads)
@@ -243,6 +301,8 @@ def format_error(exc: BaseException) -> str:
 
 
 def error_record(exc: BaseException) -> dict[str, str]:
+    if isinstance(exc, NodeFailed):
+        return {"error": str(exc), "traceback": exc.child_traceback}
     return {
         "error": format_error(exc),
         "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))[-8000:],
@@ -278,3 +338,10 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+if __name__ == "__main__":
+    # run the imported module's _main, not this __main__ copy, so that kinds register in one registry
+    from trajbackdoor.experiments import tasks as _tasks
+
+    sys.exit(_tasks._main(sys.argv[1:]))
