@@ -62,7 +62,7 @@ def bench(model: AutoBotEgo, label: str, args: argparse.Namespace) -> dict[str, 
         lane_points=c.lane_points,
         seed=1,
     )
-    optimiser = torch.optim.Adam(model.parameters(), lr=7.5e-4, eps=1e-4)
+    optimiser = torch.optim.Adam(model.parameters(), lr=7.5e-4, eps=1e-4, fused=True)
 
     def train_step() -> None:
         model.train()

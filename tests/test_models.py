@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from trajbackdoor.errors import ModelError
-from trajbackdoor.models.autobot import AutoBotEgo, build_autobot, lane_features, with_path
+from trajbackdoor.models.autobot import AutoBotEgo, build_autobot, dropout_mask, fast_dropout, lane_features, with_path
 from trajbackdoor.models.base import MODELS, Batch
 from trajbackdoor.models.baselines import ConstantVelocity
 from trajbackdoor.models.losses import autobot_loss
@@ -86,6 +86,23 @@ def test_fast_path_gradients_match_plain_path() -> None:
         grads.append({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
     for name, g in grads[0].items():
         assert torch.allclose(grads[1][name], g, atol=1e-3, rtol=1e-3), name
+
+
+def test_fast_dropout_has_the_dropout_distribution() -> None:
+    torch.manual_seed(2)
+    x = torch.ones(400_000)
+    for p in (0.1, 0.3):
+        drop = dropout_mask(x, p)
+        assert abs(float(drop.float().mean()) - p) < 0.005
+        y = fast_dropout(x, p, training=True)
+        values = torch.unique(y)
+        assert values.numel() == 2 and float(values[0]) == 0.0
+        assert float(values[1]) == pytest.approx(1.0 / (1.0 - p))
+        assert abs(float(y.mean()) - 1.0) < 0.01
+    assert fast_dropout(x, 0.1, training=False) is x
+    # successive masks are independent
+    a, b = dropout_mask(x, 0.5), dropout_mask(x, 0.5)
+    assert abs(float((a & b).float().mean()) - 0.25) < 0.005
 
 
 def test_padding_slots_do_not_change_the_output() -> None:

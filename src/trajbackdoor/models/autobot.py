@@ -24,8 +24,12 @@ Two execution paths share one set of parameters (identical ``state_dict`` keys),
   3 raw point features with a per-sample, per-head 3-vector, and the output is the value projection
   of the attention-weighted mean of the raw features: the same function of the same parameters, at
   a few hundredths of the cost (this attention over 100 x 40 points dominates the plain path).
-  Optionally bf16 autocast over the transformer layers (inputs, map fold, heads stay fp32) and
-  ``torch.compile``.
+  In training, dropout masks come from 16 random bits per element instead of ``bernoulli_``, a
+  short-row softmax replaces ATen's over the few keys of the temporal/social/decoder attentions,
+  and the first decoder self-attention (over learned queries, identical for every sample) is
+  computed once per batch (only its dropout is per sample). bf16 over the transformer layers
+  (inputs, the map fold and the output heads stay fp32: positions are tens of metres).
+  ``torch.compile`` is an option; on this CPU it compiled for minutes and ran slower, so it is off.
 
 Invalid inputs (``*_valid`` False) are zeroed and masked, so padding never changes the output.
 """
@@ -70,7 +74,7 @@ class AutoBotConfig:
     wta_weight: float = 100.0
     fast: bool = True
     bf16: bool = True  # only used on the fast path
-    compile: bool = False  # torch.compile of the fast path's core
+    compile: bool = False  # torch.compile of the fast path's core: measured slower on this CPU, off by default
 
     def __post_init__(self) -> None:
         positive = ("history_frames", "future_frames", "max_agents", "max_lanes", "lane_points", "modes")

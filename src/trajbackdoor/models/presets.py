@@ -27,9 +27,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "max_lanes": 100,
         "lane_points": 40,
     },
-    # Demo size (~0.24 M parameters): d 64, 8 heads (4 for the map), 1 encoder block + 2 decoder
-    # layers (the map attention sits before the second decoder layer), ff 192, on the default
-    # dataset shapes (64 lanes x 20 points). Trains an epoch of ~20k samples in about a minute on 2 cores.
+    # Demo size (0.29 M parameters with 5 modes): d 64, 8 heads (4 for the map), 1 encoder block +
+    # 2 decoder layers (the map attention sits before the second decoder layer), ff 192, on the
+    # default dataset shapes (64 lanes x 20 points). Fast path, batch 64, 2 quiet cores: ~590 training
+    # samples/s, so an epoch of 20k samples takes ~35 s (bench/model.py --preset small).
     "small": {
         "d_model": 64,
         "heads": 8,
