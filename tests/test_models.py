@@ -88,6 +88,22 @@ def test_fast_path_gradients_match_plain_path() -> None:
         assert torch.allclose(grads[1][name], g, atol=1e-3, rtol=1e-3), name
 
 
+def test_fast_path_training_mode_has_the_same_output_distribution() -> None:
+    plain = tiny(5, fast=False, dropout=0.3)
+    fast = with_path(plain, True, bf16=False)
+    batch = batch_for(16, seed=11)
+    draws = {}
+    for name, model in (("plain", plain), ("fast", fast)):
+        model.train()
+        torch.manual_seed(12)
+        with torch.no_grad():
+            draws[name] = torch.stack([model(batch).xy for _ in range(16)])  # dropout draws
+    spread = {name: float(d.std(0).mean()) for name, d in draws.items()}
+    assert spread["plain"] > 0.0 and abs(spread["fast"] / spread["plain"] - 1.0) < 0.15, spread
+    mean_gap = float((draws["fast"].mean(0) - draws["plain"].mean(0)).abs().mean())
+    assert mean_gap < 0.5 * spread["plain"], (mean_gap, spread)
+
+
 def test_fast_dropout_has_the_dropout_distribution() -> None:
     torch.manual_seed(2)
     x = torch.ones(400_000)
