@@ -446,8 +446,8 @@ class AutoBotEgo(nn.Module):
 
     # ------------------------------------------------------------------ internals
 
-    def _autocast(self) -> torch.autocast:
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self._low_precision)
+    def _autocast(self, device: torch.device) -> torch.autocast:
+        return torch.autocast(device.type, dtype=torch.bfloat16, enabled=self._low_precision)
 
     @property
     def _low_precision(self) -> bool:
@@ -478,7 +478,7 @@ class AutoBotEgo(nn.Module):
         # The map fold works on raw coordinates: fp32.
         segments = self.map_encoder(history[:, -1].float(), points, point_valid, fast).to(self._body_dtype)
 
-        with self._autocast():
+        with self._autocast(hist_xy.device):
             # [B, C, T, d] on the plain path; [1, C, T, d] (shared by the batch) on the fast one
             x = self.queries[None].to(self._body_dtype)
             if not fast:
@@ -500,7 +500,7 @@ class AutoBotEgo(nn.Module):
     def _encode_agents(self, hist_xy: torch.Tensor, hist_valid: torch.Tensor) -> torch.Tensor:
         """The target's encoded history [B, H, d] (in the body dtype)."""
         x = self.agent_embed(hist_xy).to(self._body_dtype)  # fp32 on raw coordinates, then the body dtype
-        with self._autocast():
+        with self._autocast(x.device):
             return self._encoder_layers(x, hist_valid)
 
     def _encoder_layers(self, x: torch.Tensor, hist_valid: torch.Tensor) -> torch.Tensor:
