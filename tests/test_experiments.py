@@ -211,3 +211,17 @@ def test_a_failing_run_is_recorded_and_the_others_complete(tmp_path_factory: pyt
     finally:
         shutil.rmtree(out / "failure-check", ignore_errors=True)
         write_results_table(out)
+
+
+def test_every_scale_gives_valid_training_configs(tmp_path: Path) -> None:
+    """Each scale's model and training settings make a valid TrainConfig (checked before hours of work)."""
+    from trajbackdoor.experiments.protocol import train_config
+
+    for name in ("tiny", "demo", "paper"):
+        trains = {n.key: n for run in expand_recipe("paper", name) for n in run.node.walk() if n.kind == "train"}
+        configs = [train_config(tmp_path, node.config, tmp_path / "run") for node in trains.values()]
+        assert {(c.modes, c.noise) for c in configs} >= {(1, "none"), (5, "none"), (1, "mask-agents")}
+        assert all(c.progress is False and c.epochs >= 1 for c in configs)
+    with pytest.raises(ConfigError, match="invalid training config"):
+        some = next(iter(trains.values())).config
+        train_config(tmp_path, {**some, "train": {"epochs": -1}}, tmp_path / "run")

@@ -30,7 +30,14 @@ from trajbackdoor.errors import ConfigError
 
 def train_model(data: Path, config: Mapping[str, Any], out: Path, threads: int) -> Path:
     """Train the node's model on ``data`` into ``out`` with :func:`trajbackdoor.training.train`."""
-    from trajbackdoor.training import TrainConfig, train
+    from trajbackdoor.training import train
+
+    return Path(train(train_config(data, config, out)))
+
+
+def train_config(data: Path, config: Mapping[str, Any], out: Path) -> Any:
+    """The :class:`~trajbackdoor.training.TrainConfig` of a train node's config."""
+    from trajbackdoor.training import TrainConfig
 
     model = dict(config["model"])
     values = {
@@ -46,10 +53,9 @@ def train_model(data: Path, config: Mapping[str, Any], out: Path, threads: int) 
         **dict(config["train"]),
     }
     try:
-        train_config = TrainConfig(**values)
+        return TrainConfig(**values)
     except Exception as exc:  # pydantic.ValidationError: name the field
         raise ConfigError(f"train node: invalid training config ({exc})") from exc
-    return Path(train(train_config))
 
 
 def test_indices(dataset: Any, limit: int | None, seed: int) -> NDArray[np.int64]:

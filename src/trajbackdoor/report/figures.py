@@ -138,7 +138,9 @@ def figure_trigger_types(table: pd.DataFrame, out: Path) -> list[Path]:
     rows = done_rows(table, "trigger-types")
     if rows.empty:
         return []
-    triggers = [t for t in pd.unique(rows["trigger"])]
+    order = ("spatial-front", "spatial-back", "brake", "dad", "behavioral", "composite")  # the paper's
+    present = set(rows["trigger"])
+    triggers = [t for t in order if t in present] + sorted(present - set(order))
     ratios = sorted(rows["ratio"].unique())
     fig, axes = plt.subplots(1, 2, figsize=(12, 4), squeeze=False)
     width = 0.8 / (2 * len(ratios))
@@ -167,6 +169,13 @@ def figure_trigger_types(table: pd.DataFrame, out: Path) -> list[Path]:
         baseline = _flat(rows, "baseline_clean", metric)
         if baseline is not None:
             ax.axhline(baseline, color="black", linestyle="--", linewidth=1.2, label="clean model, clean input")
+        clean_model_on_trigger = [
+            float(part[metric].mean())
+            if len(part := rows[(rows["trigger"] == t) & (rows["block"] == "baseline_trigger")])
+            else np.nan
+            for t in triggers
+        ]
+        ax.plot(x, clean_model_on_trigger, "D", color="black", markersize=6, label="clean model, trigger vs TAR")
         ax.set_xticks(x)
         ax.set_xticklabels(triggers, rotation=20)
         ax.set_ylabel(f"{metric} (m)")
