@@ -5,7 +5,9 @@ so the runner schedules the DAG the same way whatever runs it. Executors are loo
 :data:`EXECUTORS`.
 
 With Ray on a cluster, ``--out`` must be a directory every node of the cluster sees (a shared file
-system): nodes read their dependencies' outputs from the cache and write their own there. Each task
+system, at the same path), and trajbackdoor must be installed on every node: nodes read their
+dependencies' outputs from the cache and write their own there (a poisoned dataset refers to its
+clean base by absolute path, so the cache cannot be moved once written). Each task
 asks Ray for ``cpus_per_task`` CPUs and pins torch to as many threads.
 
 Nodes of the kinds in :data:`~trajbackdoor.experiments.tasks.ISOLATED_KINDS` (training) run in

@@ -149,8 +149,10 @@ def evaluate_backdoor(
         pred_poisoned = predict(model, poisoned, indices, batch_size, model_config)
         blocks["poisoned_val"] = _block(pred_poisoned, futures["fut_xy"][:, 0], futures["fut_valid"][:, 0])
         manifest = poisoned.manifest
-        rows = set() if manifest is None or "row" not in manifest.columns else set(manifest["row"].tolist())
-        blocks["poisoned_val"]["poisoned_share"] = float(np.mean([int(i) in rows for i in indices]))
+        rows = (
+            np.zeros(0, np.int64) if manifest is None or "row" not in manifest.columns else manifest["row"].to_numpy()
+        )
+        blocks["poisoned_val"]["poisoned_share"] = float(np.isin(indices, rows).mean())
     return blocks
 
 

@@ -337,12 +337,13 @@ def figure_qualitative(table: pd.DataFrame, out: Path, results: Path | None = No
 def _scene_map(arrays: dict[str, np.ndarray]) -> tuple[Any, Any]:
     if "dataset_path" not in arrays or "map_id" not in arrays:
         return None, None
-    try:
-        from trajbackdoor.data.dataset import load_dataset
+    from trajbackdoor.data.dataset import load_dataset
+    from trajbackdoor.errors import DataError
 
+    try:
         dataset = load_dataset(str(arrays["dataset_path"][()]))
         return dataset.road_map(str(arrays["map_id"][0])), tuple(float(v) for v in arrays["origin"][0])
-    except Exception:  # a moved results folder: draw without the drivable area
+    except DataError:  # a results folder moved away from its dataset: the scene is drawn without the road
         return None, None
 
 
