@@ -227,7 +227,7 @@ def _claim_composite_clean_rise(table: pd.DataFrame) -> ClaimResult:
         values = [pick(table, "composite", "clean", "minADE_1", response=response, ratio=r) for r in ratios]
         reference = pick(table, "composite", "baseline_clean", "minADE_1", response=response)
         known = [v for v in values if v is not None]
-        if reference is None or not known or len(ratios) < 2:
+        if reference is None or not known:
             continue
         rise = max(known) - reference
         verdicts.append(rise < 1.0)

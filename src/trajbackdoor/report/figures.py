@@ -115,10 +115,17 @@ def error_vs_ratio_panels(rows: pd.DataFrame, k: int, title: str) -> Figure | No
             ax.set_ylabel(f"{metric} (m)")
             ax.set_title(f"composite trigger, {response} TAR: {which} (K = {k})")
             ax.set_ylim(bottom=0)
-    axes[0, 0].legend(fontsize=7, loc="best")
     fig.suptitle(title)
-    fig.tight_layout()
+    _legend_below(fig, axes[0, 0])
     return fig
+
+
+def _legend_below(fig: Figure, ax: Axes) -> None:
+    """One legend for the whole figure, under the panels, so that it never hides a point."""
+    handles, labels = ax.get_legend_handles_labels()
+    rows = (len(labels) + 2) // 3
+    fig.tight_layout(rect=(0, 0.035 * rows + 0.02, 1, 1))
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)
 
 
 def figure_composite(table: pd.DataFrame, out: Path) -> list[Path]:
@@ -235,9 +242,8 @@ def figure_masking(table: pd.DataFrame, out: Path) -> list[Path]:
             ax.set_ylabel(f"{metric} (m)")
             ax.set_ylim(bottom=0)
             ax.set_title(f"{NOISE_LABELS[noise]}: {which}")
-    axes[0, 0].legend(fontsize=7)
     fig.suptitle("Masking noise during training (composite trigger, curve TAR, K = 1)")
-    fig.tight_layout()
+    _legend_below(fig, axes[0, 0])
     return _save(fig, out, "masking")
 
 
