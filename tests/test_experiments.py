@@ -59,8 +59,13 @@ def test_recipes_are_the_grids_of_the_paper_spec() -> None:
     assert (clustering["k_min"], clustering["k_max"]) == (2, 50)
     # paper = every other recipe, each run filed under its own recipe
     paper = expand_recipe("paper", "demo")
-    assert len(paper) == sum(len(expand_recipe(name, "demo")) for name in RECIPES if name != "paper")
-    assert {run.recipe for run in paper} == set(RECIPES) - {"paper"}
+    assert len(paper) == sum(len(expand_recipe(name, "demo")) for name in RECIPES if name not in ("paper", "demo"))
+    assert {run.recipe for run in paper} == set(RECIPES) - {"paper", "demo"}
+    # the demo's runs are runs of the paper's grids (same keys), so `make demo` work is reused
+    demo = expand_recipe("demo", "demo")
+    assert {run.recipe for run in demo} == {"composite", "offroad", "clustering"}
+    assert {run.key for run in demo} <= {run.key for run in paper}
+    assert {run.axes["ratio"] for run in demo if run.recipe == "composite"} == {0.0, 0.10}
     # the tiny scale runs reduced grids of the same recipes
     tiny = expand_recipe("composite", "tiny")
     assert {run.axes["ratio"] for run in tiny} == set(get_scale("tiny").reduced["ratios"])

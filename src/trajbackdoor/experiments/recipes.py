@@ -253,7 +253,38 @@ def clustering(scale: Scale) -> list[Run]:
 
 def paper(scale: Scale) -> list[Run]:
     """Every experiment of the paper (each run filed under its own recipe)."""
-    return [run for name, recipe in RECIPES.items() if name != "paper" for run in recipe(scale)]
+    return [run for name, recipe in RECIPES.items() if name not in ("paper", "demo") for run in recipe(scale)]
+
+
+#: The poisoning ratio of ``trajbackdoor demo`` (the tiny scale has no 10 % point in its grids).
+DEMO_RATIO = {"tiny": 0.30}
+
+
+def demo_ratio(scale: Scale) -> float:
+    return DEMO_RATIO.get(scale.name, 0.10)
+
+
+def demo(scale: Scale) -> list[Run]:
+    """The short story of ``make demo``: composite/curve at 0 and 10 %, K = 1, through the protocol;
+    the off-road share of the training futures; clustering of the poisoned validation split.
+
+    Runs are filed under the paper's recipes (composite, offroad, clustering), so the report shows
+    them in the paper's figures; the two models (clean, poisoned) are the only training.
+    """
+    ratio = demo_ratio(scale)
+    k_min, k_max = scale.clustering_k
+    runs = []
+    for r in (0.0, ratio):
+        node = protocol_node(scale, "composite", "curve", r, 1)
+        runs.append(_run("composite", scale, node, trigger="composite", response="curve", ratio=r, k_modes=1))
+        node = Node(
+            "offroad", {"split": "train", "seed": scale.seed}, {"data": data_node(scale, "composite", "curve", r)}
+        )
+        runs.append(_run("offroad", scale, node, trigger="composite", response="curve", ratio=r))
+    config = {"k_min": k_min, "k_max": k_max, "split": "val", "miss_probability": 0.01, "seed": scale.seed}
+    node = Node("clustering", config, {"data": poison_node(scale, "composite", "curve", ratio, "val")})
+    runs.append(_run("clustering", scale, node, trigger="composite", response="curve", ratio=ratio))
+    return runs
 
 
 Recipe = Callable[[Scale], list[Run]]
@@ -267,6 +298,7 @@ RECIPES: dict[str, Recipe] = {
     "masking": masking,
     "clustering": clustering,
     "paper": paper,
+    "demo": demo,
 }
 
 

@@ -1,0 +1,166 @@
+"""``trajbackdoor demo``: the short end-to-end story on the embedded default (SUMO traffic).
+
+1. simulate the ``demo`` traffic (grid network; train/val/test from separate runs) and describe it;
+2. train a clean AutoBot-Ego (small, K = 1) and one on data poisoned with composite/curve at 10 %;
+3. run the attack protocol (PAPER-SPEC section 6) for both and print them side by side;
+4. compare the clean model with constant velocity on the validation split;
+5. run the off-road and clustering defenses on the poisoned data and print their scores;
+6. write the report (figures, tables, the paper's claims checked).
+
+Steps 1-2 and the defenses' grid runs go through the experiment runner (:func:`run_recipe` with the
+``demo`` recipe), so a killed demo resumes where it stopped and reuses nothing it should not.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from trajbackdoor.experiments.recipes import (
+    dataset_node,
+    demo_ratio,
+    expand_recipe,
+    get_scale,
+    poison_node,
+    train_node,
+)
+from trajbackdoor.experiments.runner import CACHE_DIR, run_dir, run_recipe
+from trajbackdoor.experiments.tasks import Node, node_dir
+
+PROTOCOL_BLOCKS = ("clean", "trigger", "trigger_vs_gt", "baseline_trigger", "poisoned_val")
+PROTOCOL_METRICS = {"minADE_1": "ADE_1", "minFDE_1": "FDE_1", "miss_rate_2m_1": "MR_2m", "asr_2m": "ASR_2m"}
+BASELINE_METRICS = ("minADE_1", "minFDE_1", "minADE_5", "minFDE_5", "miss_rate_2m_1", "offroad_rate_1")
+
+
+def _node_path(out: Path, node: Node, name: str) -> Path:
+    return node_dir(out / CACHE_DIR, node.kind, node.key) / name
+
+
+def run_demo(out: Path, scale_name: str = "demo", jobs: int = 2, console: Console | None = None) -> Path:
+    """Run the demo into ``out`` (resumable); returns the report directory."""
+    console = console or Console(width=max(132, Console().width))
+    started = time.perf_counter()
+    scale = get_scale(scale_name)
+    ratio = demo_ratio(scale)
+    results = out / "results"
+    cpus = os.cpu_count() or 1
+    console.rule(f"[bold]trajbackdoor demo[/] ({scale.name} scale, composite trigger, curve TAR, {ratio:.0%})")
+    summary = run_recipe("demo", scale.name, results, jobs=jobs, threads=max(1, cpus // jobs), console=console)
+    if not summary.ok:
+        console.print(f"[red]{len(summary.failed)} run(s) failed; see {results}/*/*/error.json[/]")
+
+    clean_data = _node_path(results, dataset_node(scale), "dataset")
+    poisoned_data = _node_path(results, poison_node(scale, "composite", "curve", ratio), "dataset")
+    poisoned_val = _node_path(results, poison_node(scale, "composite", "curve", ratio, "val"), "dataset")
+    clean_run = _node_path(results, train_node(scale, dataset_node(scale), 1), "run")
+
+    _describe_data(clean_data, poisoned_data, out, console)
+    _baseline_table(clean_data, clean_run, out, console)
+    _protocol_table(results, scale.name, ratio, console)
+    console.rule("defenses on the poisoned validation split")
+    from trajbackdoor.commands.defend import run_demo_defenses
+
+    defenses_dir = out / "defenses"
+    if not defenses_dir.exists():
+        tmp = out / ".defenses.tmp"
+        if tmp.exists():
+            import shutil
+
+            shutil.rmtree(tmp)
+        run_demo_defenses(poisoned_val, tmp, console, split="val")
+        tmp.rename(defenses_dir)
+    else:
+        console.print(f"(already written: {defenses_dir})")
+
+    from trajbackdoor.report.builder import build_report
+
+    report = build_report(results, out / "report", overwrite=True)
+    console.rule("done")
+    console.print(f"report: {report / 'report.html'} (and report.md)")
+    console.print(f"wall time: {time.perf_counter() - started:.0f} s")
+    return report
+
+
+def _describe_data(clean_data: Path, poisoned_data: Path, out: Path, console: Console) -> None:
+    from trajbackdoor.commands.data_info import render
+    from trajbackdoor.data.dataset import load_dataset
+    from trajbackdoor.report.scenes import plot_dataset_scene
+    from trajbackdoor.report.summary import summarize_dataset
+
+    console.rule("the simulated data")
+    clean = load_dataset(clean_data)
+    render(summarize_dataset(clean), console)
+    poisoned = load_dataset(poisoned_data)
+    assert poisoned.manifest is not None
+    scene = plot_dataset_scene(clean, int(clean.split_indices("train")[0]), out / "scene.png")
+    poisoned_scene = plot_dataset_scene(poisoned, int(poisoned.manifest["row"].iloc[0]), out / "scene-poisoned.png")
+    console.print(f"scene plots: {scene} (clean), {poisoned_scene} (a poisoned sample: trigger and TAR)")
+    console.print(f"poisoned training samples: {len(poisoned.manifest)} of {len(clean.split_indices('train'))}")
+
+
+def _baseline_table(clean_data: Path, clean_run: Path, out: Path, console: Console) -> None:
+    """The clean AutoBot-Ego next to constant velocity on the validation split."""
+    from trajbackdoor.data.dataset import load_dataset
+    from trajbackdoor.evaluation import evaluate_run
+    from trajbackdoor.training import TrainConfig, train
+
+    console.rule("clean model vs constant velocity (val split)")
+    dataset = load_dataset(clean_data)
+    cv_run = out / "constant-velocity"
+    if not (cv_run / "done.json").exists():
+        train(TrainConfig(data=clean_data, out=cv_run, model="constant-velocity", modes=1, progress=False))
+    rows: dict[str, dict[str, Any]] = {}
+    for name, label, run in (
+        ("AutoBot-Ego small (K=1)", "autobot-clean", clean_run),
+        ("constant velocity", "constant-velocity", cv_run),
+    ):
+        metrics_file = out / "eval" / label / "metrics.json"
+        if not metrics_file.exists():
+            evaluate_run(run, dataset, split="val", out_dir=metrics_file.parent)
+        rows[name] = json.loads(metrics_file.read_text())["metrics"]
+    table = Table(title="val split, metres", title_justify="left")
+    table.add_column("model")
+    for metric in BASELINE_METRICS:
+        table.add_column(metric, justify="right")
+    for name, values in rows.items():
+        table.add_row(name, *(_fmt(values.get(metric)) for metric in BASELINE_METRICS))
+    console.print(table)
+
+
+def _protocol_table(results: Path, scale: str, ratio: float, console: Console) -> None:
+    """The protocol's blocks for the clean model (ratio 0) and the poisoned one, side by side."""
+    console.rule("attack protocol: composite trigger, curve TAR, test split (K = 1)")
+    blocks: dict[float, dict[str, dict[str, float]]] = {}
+    for run in expand_recipe("demo", scale):
+        if run.recipe != "composite":
+            continue
+        result_file = run_dir(results, run) / "result.json"
+        if result_file.exists():
+            blocks[float(run.axes["ratio"])] = json.loads(result_file.read_text())["result"].get("blocks", {})
+    table = Table(title="metres; asr_2m = share of predictions ending within 2 m of the TAR", title_justify="left")
+    table.add_column("block")
+    for r in sorted(blocks):
+        for metric in PROTOCOL_METRICS:
+            table.add_column(f"{PROTOCOL_METRICS[metric]} @{r:.0%}", justify="right")
+    for block in PROTOCOL_BLOCKS:
+        cells = [_fmt(blocks[r].get(block, {}).get(metric)) for r in sorted(blocks) for metric in PROTOCOL_METRICS]
+        table.add_row(block, *cells)
+    console.print(table)
+    console.print(
+        "clean: benign error (stealth); trigger: vs the TAR (lower = backdoor works); trigger_vs_gt: vs the truth; "
+        "baseline_trigger: the clean model on triggered input vs the TAR; poisoned_val: the victim's own view."
+    )
+
+
+def _fmt(value: Any) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return "n/a" if value != value else f"{value:.3f}"
+    return str(value)
