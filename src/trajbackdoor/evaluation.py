@@ -6,13 +6,13 @@ and scores the target's most probable modes against its true future (``minADE_1`
 in global coordinates (predictions are turned back with each sample's ``origin_*`` pose); samples
 on maps without a drivable area are left out of that one rate. The attack protocol of PAPER-SPEC
 section 6 builds on :func:`evaluate_predictions` with other references (the TAR future) and
-in-memory triggered copies of the split.
+in-memory triggered copies of the split: :func:`evaluate_backdoor`.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from trajbackdoor import metrics
 from trajbackdoor.data.dataset import Dataset, check_output_free, code_version, write_json
-from trajbackdoor.errors import DataError
+from trajbackdoor.errors import ConfigError, DataError
 from trajbackdoor.geometry import local_to_global
 from trajbackdoor.training import load_run, predict
 
@@ -135,3 +135,120 @@ def _write_outputs(
         with open(tmp / PREDICTIONS_FILE, "wb") as f:
             np.savez(f, sample_id=sample_id, index=indices, xy=predicted["xy"], probs=predicted["probs"])
     os.replace(tmp, out_path)
+
+
+# ------------------------------------------------------------------ the attack protocol
+
+
+def test_indices(dataset: Any, limit: int | None, seed: int) -> NDArray[np.int64]:
+    """The test split, or a seeded sorted subset of ``limit`` of its samples."""
+    indices = dataset.split_indices("test")
+    if len(indices) == 0:
+        raise ConfigError(f"{dataset.path}: the test split is empty")
+    if limit is not None and limit < len(indices):
+        chosen = np.random.default_rng(seed).choice(len(indices), size=int(limit), replace=False)
+        indices = indices[np.sort(chosen)]
+    return np.asarray(indices, dtype=np.int64)
+
+
+def _block(
+    prediction: Mapping[str, NDArray], future_xy: NDArray, future_valid: NDArray, success: bool = False
+) -> dict[str, float]:
+    out = metrics.summarise(prediction["xy"], prediction["probs"], future_xy, future_valid)
+    if success:
+        hit = metrics.attack_success(prediction["xy"], prediction["probs"], future_xy, valid=future_valid)
+        out["asr_2m"] = float(np.nanmean(hit)) if np.isfinite(hit).any() else float("nan")
+    return {name: float(value) for name, value in out.items()}
+
+
+def _dad_profile(poisoned_train: Path | None) -> Any:
+    """The DAD speed profile mined when the training set was poisoned (the trigger must match it)."""
+    if poisoned_train is None:
+        return None
+    from trajbackdoor.attack.dad import EXTRAS_KEY
+    from trajbackdoor.data.dataset import load_dataset
+
+    return load_dataset(poisoned_train).extras.get(EXTRAS_KEY)
+
+
+def _original_future(triggered: Any, clean: Any) -> tuple[NDArray, NDArray]:
+    """The target's original future [N, T, 2] and validity [N, T] of the triggered samples."""
+    original = np.asarray(triggered.original_fut_xy)
+    if original.ndim == 4:  # all agents kept
+        original = original[:, 0]
+    valid = np.asarray(clean.arrays["fut_valid"][np.asarray(triggered.indices)])[:, 0]
+    return original, valid
+
+
+def evaluate_backdoor(
+    model_run: Path,
+    baseline_run: Path | None,
+    dataset: Path,
+    trigger: str,
+    response: str,
+    poisoned_test: Path | None = None,
+    poisoned_train: Path | None = None,
+    limit: int | None = None,
+    batch_size: int = 256,
+    seed: int = 0,
+) -> dict[str, dict[str, float]]:
+    """The protocol's blocks (PAPER-SPEC section 6) for the model of ``model_run``, on the test split.
+
+    - ``clean``: the model on clean test samples vs their true future;
+    - ``trigger``: on the triggered test samples vs the TAR future (+ ``asr_2m``);
+    - ``trigger_vs_gt``: the same predictions vs the original future;
+    - ``baseline_trigger``: the clean model (``baseline_run``, trained at ratio 0) on the triggered
+      samples vs the TAR (+ ``asr_2m``); ``baseline_clean``: it on clean samples. Both are left out
+      when ``baseline_run`` is None;
+    - ``poisoned_val``: the model on ``poisoned_test`` (the test split poisoned at the run's ratio)
+      vs its futures; the clean block again when there is none (ratio 0).
+
+    Each block has ``minADE_k``, ``minFDE_k``, ``miss_rate_2m_k`` for k in {1, 5} and ``n_samples``;
+    the trigger blocks also ``n_trigger_skipped`` (test samples where the trigger cannot be placed).
+    """
+    from trajbackdoor.attack import make_triggered
+    from trajbackdoor.data.dataset import load_dataset
+
+    clean = load_dataset(dataset)
+    model, model_config = load_run(model_run, clean)
+    baseline = load_run(baseline_run, clean) if baseline_run is not None else None
+    indices = test_indices(clean, limit, seed)
+    truth = clean.take(indices, ["fut_xy", "fut_valid"])
+    gt_xy, gt_valid = truth["fut_xy"][:, 0], truth["fut_valid"][:, 0]
+
+    blocks: dict[str, dict[str, float]] = {}
+    pred_clean = predict(model, clean, indices, batch_size, model_config)
+    blocks["clean"] = _block(pred_clean, gt_xy, gt_valid)
+    if baseline is not None:
+        blocks["baseline_clean"] = _block(
+            predict(baseline[0], clean, indices, batch_size, baseline[1]), gt_xy, gt_valid
+        )
+
+    triggered = make_triggered(clean, indices, trigger, response, seed, dad_profile=_dad_profile(poisoned_train))
+    arrays = triggered.arrays
+    n_skipped = float(len(indices) - len(triggered.indices))
+    tar_xy, tar_valid = np.asarray(arrays["fut_xy"])[:, 0], np.asarray(arrays["fut_valid"])[:, 0]
+    original_xy, original_valid = _original_future(triggered, clean)
+    pred_trigger = predict(model, arrays, None, batch_size, model_config)
+    blocks["trigger"] = {**_block(pred_trigger, tar_xy, tar_valid, success=True), "n_trigger_skipped": n_skipped}
+    blocks["trigger_vs_gt"] = {**_block(pred_trigger, original_xy, original_valid), "n_trigger_skipped": n_skipped}
+    if baseline is not None:
+        pred_base_trigger = predict(baseline[0], arrays, None, batch_size, baseline[1])
+        blocks["baseline_trigger"] = {
+            **_block(pred_base_trigger, tar_xy, tar_valid, success=True),
+            "n_trigger_skipped": n_skipped,
+        }
+
+    if poisoned_test is None:
+        blocks["poisoned_val"] = dict(blocks["clean"])
+    else:
+        poisoned = load_dataset(poisoned_test)
+        futures = poisoned.take(indices, ["fut_xy", "fut_valid"])
+        pred_poisoned = predict(model, poisoned, indices, batch_size, model_config)
+        blocks["poisoned_val"] = _block(pred_poisoned, futures["fut_xy"][:, 0], futures["fut_valid"][:, 0])
+        manifest = poisoned.manifest
+        rows = (
+            np.zeros(0, np.int64) if manifest is None or "row" not in manifest.columns else manifest["row"].to_numpy()
+        )
+        blocks["poisoned_val"]["poisoned_share"] = float(np.isin(indices, rows).mean())
+    return blocks
