@@ -17,7 +17,7 @@ def main() -> None:
     here = Path(__file__).resolve().parent
     for script in SCRIPTS:
         print(f"==> {script}", flush=True)
-        subprocess.run([sys.executable, str(here / script), *sys.argv[1:]], check=True)
+        subprocess.run([sys.executable, str(here / script)], check=True)
 
 
 if __name__ == "__main__":
