@@ -244,14 +244,14 @@ def _claim_composite_never_zero(table: pd.DataFrame) -> ClaimResult:
     observed: dict[str, float | None] = {}
     for response in ("brake", "curve"):
         ratios = ratios_of(table, "composite", response=response)
-        if not ratios or max(ratios) <= 0:
+        if not ratios or max(ratios) < 0.5:  # the claim is about high ratios (paper: 100 %)
             continue
         value = pick(table, "composite", "trigger", "minADE_1", response=response, ratio=max(ratios))
         verdicts.append(None if value is None else value > 0.1)
         observed[f"{response}@{max(ratios):g} trigger ADE"] = value
     return ClaimResult(
         _all(verdicts) if verdicts else None,
-        "per TAR: trigger minADE_1 at the largest ratio (paper: 100 %) > 0.1 m",
+        "per TAR: trigger minADE_1 at the largest ratio (paper: 100 %; needs one >= 50 %) > 0.1 m",
         observed,
     )
 
