@@ -65,9 +65,13 @@ def poison_kind(ctx: NodeContext) -> dict[str, Any]:
 
     clean = _load(ctx.inputs["dataset"].file("dataset"))
     c = ctx.config
+    ratio = float(c["ratio"])
+    # At 100 % every sample would have to take the trigger plausibly; poison all that can (the
+    # manifest and the poisoned count say how many) instead of failing the grid point.
     path = poison_dataset(
-        clean, c["trigger"], c["response"], float(c["ratio"]), int(c["seed"]), ctx.workdir / "dataset", split=c["split"]
-    )
+        clean, c["trigger"], c["response"], ratio, int(c["seed"]), ctx.workdir / "dataset", split=c["split"],
+        allow_fewer=ratio >= 1.0,
+    )  # fmt: skip
     poisoned = _load(path)
     manifest = poisoned.manifest
     return {
