@@ -15,8 +15,9 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
+from trajbackdoor.attack.registry import checked_params, registered_class
 from trajbackdoor.attack.triggers import PATH_EXTENSION_M, interpolate_paths
-from trajbackdoor.errors import AttackError, ConfigError
+from trajbackdoor.errors import ConfigError
 from trajbackdoor.geometry import arc_length, headings_from_positions
 
 
@@ -114,15 +115,8 @@ def make_response(response: str | Response, params: Mapping[str, Any] | None = N
         if params:
             raise ConfigError("response parameters given for an already built response")
         return response
-    if response not in RESPONSES:
-        raise AttackError(f"unknown response {response!r}; known: {', '.join(RESPONSES)}")
-    cls = RESPONSES[response]
-    params = dict(params or {})
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(params) - known)
-    if unknown:
-        raise ConfigError(f"response {response!r}: unknown parameter {unknown[0]!r}; known: {', '.join(sorted(known))}")
-    return cls(**params)
+    cls = registered_class("response", response, RESPONSES)
+    return cls(**checked_params("response", response, cls, params))
 
 
 def describe_response(cls: type[Response]) -> dict[str, Any]:

@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import ndtri
 
+from trajbackdoor.attack.registry import checked_params, registered_class
 from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, SampleConfig
 from trajbackdoor.data.maps import RoadMap
 from trajbackdoor.errors import AttackError, ConfigError
@@ -778,14 +779,8 @@ def make_trigger(trigger: str | Trigger, params: Mapping[str, Any] | None = None
         if params:
             raise ConfigError("trigger parameters given for an already built trigger")
         return trigger
-    if trigger not in TRIGGERS:
-        raise AttackError(f"unknown trigger {trigger!r}; known: {', '.join(TRIGGERS)}")
-    cls = TRIGGERS[trigger]
-    params = dict(params or {})
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(params) - known)
-    if unknown:
-        raise ConfigError(f"trigger {trigger!r}: unknown parameter {unknown[0]!r}; known: {', '.join(sorted(known))}")
+    cls = registered_class("trigger", trigger, TRIGGERS)
+    params = checked_params("trigger", trigger, cls, params)
     if "speed_profile_mps" in params and params["speed_profile_mps"] is not None:
         params["speed_profile_mps"] = tuple(float(v) for v in np.asarray(params["speed_profile_mps"]).reshape(-1))
     try:
