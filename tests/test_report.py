@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 from tiny_grid import ray_results
 from trajbackdoor.cli import build_app
 from trajbackdoor.errors import ConfigError
-from trajbackdoor.report.builder import CLAIMS, PAPER_NUMBERS, build_report, judge_claims
+from trajbackdoor.report.builder import CLAIMS, PAPER_NUMBERS, _table_rows, build_report, judge_claims
 from trajbackdoor.report.figures import make_figures
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -200,3 +200,12 @@ def test_figures_skip_experiments_without_rows(tmp_path: Path) -> None:
     assert set(made) == {"composite"}
     assert all(p.stat().st_size > 1000 for p in made["composite"])
     assert make_figures(pd.DataFrame(), tmp_path / "none") == {}
+
+
+def test_tables_print_whole_number_columns_without_decimals() -> None:
+    frame = pd.DataFrame(
+        {"k_modes": [1.0, 5.0], "ratio": [0.05, 1.0], "budget": [105.0, float("nan")], "trigger": ["a", "b"]}
+    )
+    header, body = _table_rows(frame)
+    assert header == ["k_modes", "ratio", "budget", "trigger"]
+    assert body == [["1", "0.050", "105", "a"], ["5", "1.000", "n/a", "b"]]

@@ -73,8 +73,11 @@ def ratios_of(table: pd.DataFrame, recipe: str, **axes: Any) -> list[float]:
 
 
 def _fmt(value: float | None, digits: int = 2) -> str:
+    """``digits`` decimals; counts (whole numbers of 10 or more, e.g. a budget of samples) without any."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "n/a"
+    if float(value).is_integer() and abs(value) >= 10:
+        return f"{value:.0f}"
     return f"{value:.{digits}f}"
 
 
@@ -595,11 +598,21 @@ class Section:
 
 def _table_rows(frame: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
     header = [str(c) for c in frame.columns]
+    # A column of whole numbers (modes, budgets) is printed without decimals.
+    whole_columns = {
+        str(name)
+        for name in frame.columns
+        if pd.api.types.is_numeric_dtype(frame[name])
+        and len(frame[name].dropna())
+        and bool((frame[name].dropna() % 1 == 0).all())
+    }
     body = []
     for _, row in frame.iterrows():
         cells = []
-        for value in row:
-            if isinstance(value, float):
+        for name, value in zip(header, row, strict=True):
+            if isinstance(value, float) and name in whole_columns and not math.isnan(value):
+                cells.append(f"{value:.0f}")
+            elif isinstance(value, float):
                 cells.append(_fmt(value, 3))
             elif value is None or (isinstance(value, float) and math.isnan(value)):
                 cells.append("")
