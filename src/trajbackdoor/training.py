@@ -31,6 +31,7 @@ import os
 import platform
 import sys
 import time
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -56,6 +57,9 @@ from trajbackdoor.data.torch_data import (
 from trajbackdoor.defenses.masking import NOISES, noise_by_name
 from trajbackdoor.errors import ConfigError, DataError, ModelError
 from trajbackdoor.models.base import MODELS, Batch, Prediction
+
+# lightning 2.6.6 calls a torch 2.13 tree API that warns on every run; the warning is lightning's, not ours.
+warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
 
 #: The dataset shapes a model is built for; a dataset must match them to be evaluated.
 SHAPE_FIELDS = ("history_frames", "future_frames", "max_agents", "max_lanes", "lane_points")
