@@ -14,6 +14,8 @@ import pytest
 from attack_data import scratch, tiny_sumo
 from trajbackdoor import cli, load_dataset
 from trajbackdoor.attack import make_triggered, poison_dataset
+from trajbackdoor.diagnostics import probe_accuracy, trigger_sensitivity
+from trajbackdoor.errors import ConfigError
 from trajbackdoor.training import TrainConfig, load_run, predict, train
 
 TINY_MODEL = {"d_model": 16, "heads": 2, "map_heads": 2, "ff": 32, "encoder_blocks": 1}
@@ -81,6 +83,54 @@ def test_backdoor_protocol_without_baseline_and_bad_input(runs: dict[str, Path])
     assert _cli([*base, "--out", str(scratch("x"))]) == 2  # no --trigger / --response
     assert _cli([*base, "--trigger", "nope", "--response", "curve", "--out", str(scratch("y"))]) == 2
     assert _cli([*base, "--trigger", "composite", "--response", "curve", "--out", str(out)]) == 2  # exists
+
+
+def test_sensitivity_measures_follow_their_definitions(runs: dict[str, Path]) -> None:
+    out = scratch("sensitivity")
+    args = ["evaluate", str(runs["poisoned"]), "--data", str(runs["poisoned_data"]), "--protocol", "sensitivity",
+            "--trigger", "composite", "--response", "curve", "--limit", "60", "--out", str(out)]  # fmt: skip
+    assert _cli(args) == 0
+    payload = json.loads((out / "sensitivity.json").read_text())
+    # recompute the prediction shift and the following share from the predictions themselves
+    clean = load_dataset(runs["clean_data"])
+    indices = np.sort(np.random.default_rng(0).choice(clean.split_indices("test"), 60, replace=False))
+    triggered = make_triggered(clean, indices, "composite", "curve", 0)
+    model, config = load_run(runs["poisoned"], clean)
+    with_trigger = predict(model, triggered.arrays, None, 256, config)["xy"][:, 0]
+    without = predict(model, clean, triggered.indices, 256, config)["xy"][:, 0]
+    valid = clean.arrays["fut_valid"][triggered.indices][:, 0].astype(bool)
+    shift = (np.linalg.norm(with_trigger - without, axis=-1) * valid).sum() / valid.sum()
+    assert payload["n_samples"] == len(triggered.indices)
+    assert payload["prediction_shift_m"] == pytest.approx(shift, rel=1e-4)
+    assert payload["prediction_shift_m"] > 0  # AutoBot-Ego reads the neighbours: the trigger moves something
+    assert 0.0 <= payload["probe_accuracy"] <= 1.0 and payload["embedding_shift"] > 0
+    assert 0 < payload["n_deviating"] <= payload["n_samples"]
+    assert 0.0 <= payload["share_following_tar"] <= 1.0
+    assert payload["seed"] == 0 and payload["code_version"]
+
+
+def test_constant_velocity_is_blind_to_the_trigger(runs: dict[str, Path]) -> None:
+    cv_run = train(
+        TrainConfig(data=runs["clean_data"], out=scratch("cv-run"), model="constant-velocity", epochs=1,
+                    limit_train_samples=32, limit_val_samples=32, progress=False)
+    )  # fmt: skip
+    values = trigger_sensitivity(cv_run, runs["clean_data"], "composite", "curve", limit=60)
+    assert values.prediction_shift_m == 0.0  # it only extrapolates the target's own history
+    # its "encoding" (the target's own history) does not change either: the probe is at chance
+    assert values.embedding_shift in (None, 0.0)
+    assert values.probe_accuracy is None or values.probe_accuracy < 0.7
+    assert values.share_following_tar == 0.0
+
+
+def test_probe_accuracy_tells_separable_from_identical_features() -> None:
+    rng = np.random.default_rng(0)
+    labels = np.r_[np.zeros(100, dtype=np.int64), np.ones(100, dtype=np.int64)]
+    noise = rng.normal(size=(200, 8))
+    separable = noise + 4.0 * labels[:, None]
+    assert probe_accuracy(separable, labels) > 0.95
+    assert probe_accuracy(noise, labels) < 0.7  # the same features for both classes: chance level
+    with pytest.raises(ConfigError, match="two classes"):
+        probe_accuracy(noise[:50], labels[:50])
 
 
 def test_tiny_demo_end_to_end(capsys: pytest.CaptureFixture[str]) -> None:

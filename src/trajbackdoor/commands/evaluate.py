@@ -3,7 +3,9 @@
 ``--protocol standard`` (default) scores SPLIT against the true futures. ``--protocol backdoor``
 runs PAPER-SPEC section 6 on the test split: ``clean``, ``trigger``, ``trigger_vs_gt``,
 ``baseline_trigger`` (with ``--baseline-run``, the model trained at ratio 0) and ``poisoned_val``
-(the test split poisoned at the ratio of the run's training data).
+(the test split poisoned at the ratio of the run's training data). ``--protocol sensitivity`` says
+why a backdoor is or is not learned (:mod:`trajbackdoor.diagnostics`): whether the model's encoding
+registers the trigger (a linear probe), and how far its predictions move towards the TAR.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from trajbackdoor.errors import ConfigError
 from trajbackdoor.evaluation import METRICS_FILE, evaluate_backdoor, evaluate_run
 
 console = Console(width=max(120, Console().width))
-PROTOCOLS = ("standard", "backdoor")
+PROTOCOLS = ("standard", "backdoor", "sensitivity")
+SENSITIVITY_FILE = "sensitivity.json"
 SHOWN_METRICS = ("minADE_1", "minFDE_1", "minADE_5", "minFDE_5", "miss_rate_2m_1", "asr_2m", "n_samples")
 
 
@@ -34,7 +37,9 @@ def register(app: CliApp) -> None:
         run: Annotated[Path, typer.Argument(help="run directory written by `trajbackdoor train`")],
         data: Annotated[Path, typer.Option("--data", help="dataset directory (clean or poisoned)")],
         split: Annotated[str, typer.Option("--split", help="split to evaluate: train, val or test")] = "test",
-        protocol: Annotated[str, typer.Option("--protocol", help="standard or backdoor (PAPER-SPEC 6)")] = "standard",
+        protocol: Annotated[
+            str, typer.Option("--protocol", help="standard, backdoor (PAPER-SPEC 6) or sensitivity")
+        ] = "standard",
         trigger: Annotated[str | None, typer.Option("--trigger", help="backdoor: trigger name")] = None,
         response: Annotated[str | None, typer.Option("--response", help="backdoor: TAR name")] = None,
         baseline_run: Annotated[
@@ -54,6 +59,12 @@ def register(app: CliApp) -> None:
         if protocol not in PROTOCOLS:
             raise ConfigError(f"--protocol: unknown protocol {protocol!r}; use one of {list(PROTOCOLS)}")
         dataset = load_dataset(data)
+        if protocol == "sensitivity":
+            if trigger is None or response is None:
+                raise ConfigError("--protocol sensitivity needs --trigger and --response")
+            out_dir = out if out is not None else run / f"eval-sensitivity-{trigger}-{response}"
+            sensitivity_to_directory(run, dataset.clean.path, trigger, response, out_dir, limit, seed, batch_size)
+            return
         if protocol == "backdoor":
             if trigger is None or response is None:
                 raise ConfigError("--protocol backdoor needs --trigger and --response")
@@ -138,6 +149,53 @@ def backdoor_to_directory(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return blocks
+
+
+def sensitivity_to_directory(
+    run: Path,
+    clean_data: Path,
+    trigger: str,
+    response: str,
+    out_dir: Path,
+    limit: int | None = None,
+    seed: int = 0,
+    batch_size: int = 256,
+) -> dict[str, Any]:
+    """:func:`trajbackdoor.diagnostics.trigger_sensitivity` of ``run``, printed and written to ``out_dir``."""
+    from trajbackdoor.diagnostics import trigger_sensitivity
+
+    out_dir = check_output_free(out_dir)
+    values = trigger_sensitivity(run, clean_data, trigger, response, limit=limit, seed=seed, batch_size=batch_size)
+    payload = {
+        "protocol": "sensitivity",
+        **values.as_dict(),
+        "run": str(run.resolve()),
+        "dataset": str(Path(clean_data).resolve()),
+        "trigger": trigger,
+        "response": response,
+        "seed": seed,
+        "limit": limit,
+        "split": "test",
+        "code_version": code_version(),
+    }
+    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        write_json(tmp / SENSITIVITY_FILE, payload)
+        os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    console.print(f"trigger sensitivity of {run}: {trigger} -> {response}, test split")
+    table = Table()
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    for name, value in values.as_dict().items():
+        table.add_row(name, "n/a" if value is None else (f"{value:.3g}" if isinstance(value, float) else str(value)))
+    console.print(table)
+    console.print(f"wrote {out_dir / SENSITIVITY_FILE}")
+    return payload
 
 
 def print_blocks(blocks: dict[str, dict[str, float]]) -> None:
