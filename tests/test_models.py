@@ -13,7 +13,7 @@ from trajbackdoor.errors import ModelError
 from trajbackdoor.models.autobot import AutoBotEgo, build_autobot, dropout_mask, fast_dropout, lane_features, with_path
 from trajbackdoor.models.base import MODELS, Batch
 from trajbackdoor.models.baselines import ConstantVelocity
-from trajbackdoor.models.losses import autobot_loss
+from trajbackdoor.models.losses import autobot_loss, nll_per_mode
 from trajbackdoor.models.synthetic import plausible_batch
 
 SHAPES = {"max_lanes": 12, "lane_points": 10}
@@ -177,10 +177,21 @@ def test_loss_counts_only_valid_future_steps() -> None:
     batch.fut_valid[:, 0, 8:] = False
     changed = dataclasses.replace(batch, fut_xy=batch.fut_xy.clone())
     changed.fut_xy[:, 0, 8:] += 100.0
-    for family in ("laplace", "gaussian"):
+    for family in ("laplace", "gaussian", "mse"):
         a, _ = autobot_loss(prediction, batch, nll=family)
         b, _ = autobot_loss(prediction, changed, nll=family)
         assert torch.equal(a, b)
+
+
+def test_mse_family_is_half_the_squared_error_of_each_mode() -> None:
+    model, batch = tiny(3), batch_for(4, seed=11)
+    with torch.no_grad():
+        prediction = model(batch)
+    valid = batch.fut_valid[:, 0].bool()
+    future = torch.where(valid[..., None], batch.fut_xy[:, 0], 0.0)
+    expected = 0.5 * ((prediction.xy - future[:, None]) ** 2).sum(-1)  # [B, K, T]
+    expected = (expected * valid[:, None]).sum(-1)
+    assert torch.allclose(nll_per_mode(prediction, future, valid, "mse"), expected, rtol=1e-5)
 
 
 def test_winner_takes_all_term_is_exact_on_a_perfect_mode() -> None:

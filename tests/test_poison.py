@@ -10,7 +10,8 @@ import pytest
 
 from attack_data import nuscenes, scratch, straight_road, tiny_sumo
 from trajbackdoor.attack.dad import EXTRAS_KEY
-from trajbackdoor.attack.poison import make_triggered, poison_dataset
+from trajbackdoor.attack.plausibility import Limits
+from trajbackdoor.attack.poison import TriggeredSet, make_triggered, poison_dataset
 from trajbackdoor.cli import main
 from trajbackdoor.data.dataset import Dataset, load_dataset
 from trajbackdoor.errors import AttackError, ConfigError
@@ -205,3 +206,32 @@ def test_poisoning_an_overlay_or_an_existing_folder_is_refused(sumo_poisoned: tu
         poison_dataset(out, "composite", "brake", 0.1, 0, scratch("never"))
     with pytest.raises(Exception, match="already exists"):
         poison_dataset(load_dataset(out).clean, "composite", "brake", 0.1, 0, out)
+
+
+def test_min_response_deviation_keeps_exactly_the_samples_the_tar_changes(sumo: Dataset) -> None:
+    rows = sumo.split_indices("train")
+    every = make_triggered(sumo, rows, "composite", "curve", seed=0)
+    far = make_triggered(sumo, rows, "composite", "curve", seed=0, limits=Limits(min_response_deviation_m=5.0))
+
+    def final_deviation_m(triggered: TriggeredSet) -> np.ndarray:
+        original = np.asarray(triggered.original_fut_xy)
+        original = original[:, 0] if original.ndim == 4 else original
+        return np.linalg.norm(triggered.arrays["fut_xy"][:, 0, -1] - original[:, -1], axis=-1)
+
+    close = final_deviation_m(every) < 5.0
+    assert close.any() and not close.all()  # the tiny data has both kinds: the option has something to drop
+    assert (final_deviation_m(far) >= 5.0).all()
+    np.testing.assert_array_equal(far.indices, every.indices[~close])  # per-row draws: the rest is unchanged
+    # checked before the trigger is placed, so it also names close samples that would fail placement
+    assert far.skipped["response_close_to_truth"] >= int(close.sum())
+    assert sum(far.skipped.values()) == sum(every.skipped.values()) + int(close.sum())
+
+    # through the CLI: recorded in dataset.json, and every poisoned TAR ends >= 5 m from the truth
+    out = scratch("far-cli")
+    main(["poison", str(sumo.path), "--trigger", "composite", "--response", "curve", "--ratio", "0.05",
+          "--min-tar-deviation", "5", "--out", str(out)])  # fmt: skip
+    poisoned = load_dataset(out)
+    assert poisoned.info["attack"]["limits"]["min_response_deviation_m"] == 5.0
+    rows = poisoned.manifest["row"].to_numpy()
+    moved = np.linalg.norm(poisoned.take(rows)["fut_xy"][:, 0, -1] - sumo.take(rows)["fut_xy"][:, 0, -1], axis=-1)
+    assert len(rows) == round(0.05 * len(sumo.split_indices("train"))) and (moved >= 5.0).all()

@@ -72,6 +72,9 @@ class Limits:
     response_max_accel_mps2: float = 1.0 * G_MPS2
     response_max_lateral_accel_mps2: float = 1.0 * G_MPS2
     response_max_speed_mps: float = 50.0
+    #: attacker's choice, off by default: poison only samples whose TAR ends at least this far (m)
+    #: from the true future (a stationary target's curve TAR equals its future and teaches nothing)
+    min_response_deviation_m: float = 0.0
 
 
 @dataclass

@@ -101,6 +101,9 @@ def _attack_batch(
     tar = response.apply(arrays["fut_xy"][:, 0], target_v0, dt)
     tar_ok = check_response(tar.xy, arrays["hist_xy"][:, 0], arrays["hist_valid"][:, 0], dt, limits).ok
     reason[(reason == "") & ~tar_ok] = "response_not_drivable"
+    if limits.min_response_deviation_m > 0:
+        deviation = np.linalg.norm(tar.xy[:, -1] - arrays["fut_xy"][:, 0, -1], axis=-1)
+        reason[(reason == "") & (deviation < limits.min_response_deviation_m)] = "response_close_to_truth"
 
     s = config.history_frames + config.future_frames
     xy = np.zeros((n, s, 2))

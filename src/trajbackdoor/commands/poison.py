@@ -43,8 +43,15 @@ def register(app: CliApp) -> None:
         allow_fewer: bool = typer.Option(
             False, "--allow-fewer", help="Poison all plausible samples when fewer than asked can be (else an error)."
         ),
+        min_tar_deviation_m: float = typer.Option(
+            0.0,
+            "--min-tar-deviation",
+            min=0.0,
+            help="Poison only samples whose TAR ends at least this many metres from the true future.",
+        ),
     ) -> None:
         """Poison round(ratio x N) samples of a split with a trigger and a TAR; the clean data is not touched."""
+        from trajbackdoor.attack.plausibility import Limits
         from trajbackdoor.attack.poison import poison_dataset
         from trajbackdoor.data.dataset import load_dataset
 
@@ -61,6 +68,7 @@ def register(app: CliApp) -> None:
             path = poison_dataset(
                 data, trigger, response, ratio, seed, out, split=split, trigger_params=trigger_params,
                 response_params=response_params, progress=report, allow_fewer=allow_fewer,
+                limits=Limits(min_response_deviation_m=min_tar_deviation_m),
             )  # fmt: skip
         attack = load_dataset(path).info["attack"]
         console.print(

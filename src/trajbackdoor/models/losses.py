@@ -3,7 +3,8 @@
 Four parts (see ../shared/docs/AUTOBOT.md, "Loss"):
 
 1. ``nll``: per mode the negative log-likelihood of the true future (Laplace by default, as the
-   reference code does; a bivariate Gaussian with correlation as the paper's text says), summed
+   reference code does; a bivariate Gaussian with correlation as the paper's text says; ``mse``, half
+   the squared error, a Gaussian of unit scale: a mean estimator, for diagnostics), summed
    over x, y and the valid future steps, weighted by the mode posterior (computed without gradient).
 2. ``entropy``: entropy_weight x batch mean of the largest, over modes, time-summed entropy of the
    bivariate Gaussians with the predicted scales and correlation (the reference uses this Gaussian
@@ -25,7 +26,7 @@ import torch
 from trajbackdoor.errors import ConfigError, ModelError
 from trajbackdoor.models.base import Batch, Prediction
 
-NLL_FAMILIES = ("laplace", "gaussian")
+NLL_FAMILIES = ("laplace", "gaussian", "mse")
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
@@ -43,6 +44,8 @@ def nll_per_mode(
         z = diff / scale
         mahal = (z[..., 0].square() + z[..., 1].square() - 2.0 * rho * z[..., 0] * z[..., 1]) / one_minus
         step = _LOG_2PI + torch.log(scale).sum(-1) + 0.5 * torch.log(one_minus) + 0.5 * mahal
+    elif family == "mse":
+        step = 0.5 * diff.square().sum(-1)  # the predicted scales get no gradient from this term
     else:
         raise ConfigError(f"nll family {family!r} unknown; choose one of {NLL_FAMILIES}")
     return (step * future_valid[:, None].to(step.dtype)).sum(-1)
