@@ -133,9 +133,10 @@ def test_probe_accuracy_tells_separable_from_identical_features() -> None:
         probe_accuracy(noise[:50], labels[:50])
 
 
-def test_tiny_demo_end_to_end(capsys: pytest.CaptureFixture[str]) -> None:
+def test_tiny_demo_end_to_end(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
     out = scratch("demo")
-    assert _cli(["demo", "--scale", "tiny", "--out", str(out)]) == 0
+    monkeypatch.chdir(out.parent)  # a relative --out, as `make demo` passes it
+    assert _cli(["demo", "--scale", "tiny", "--out", out.name]) == 0
     printed = capsys.readouterr().out
     for heading in ("clean model vs constant velocity", "attack protocol", "offroad on val", "clustering on val"):
         assert heading in printed

@@ -89,7 +89,7 @@ def train_kind(ctx: NodeContext) -> dict[str, Any]:
     from trajbackdoor.experiments.protocol import train_model
 
     run_dir = train_model(ctx.inputs["data"].file("dataset"), ctx.config, ctx.workdir / "run", ctx.threads)
-    return {"run": str(Path(run_dir).relative_to(ctx.workdir))}
+    return {"run": str(Path(run_dir).resolve().relative_to(ctx.workdir.resolve()))}
 
 
 # --------------------------------------------------------------------------------------- protocol

@@ -107,7 +107,7 @@ def run_grid(
     console: Console | None = None,
 ) -> GridSummary:
     """Run every run of ``runs`` that has no result yet; returns what happened (errors included)."""
-    out = Path(out)
+    out = Path(out).resolve()  # node processes and stored relative paths need one fixed root
     cache = out / CACHE_DIR
     cache.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(cache)
