@@ -20,25 +20,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
+from common import simulated_dataset
 from trajbackdoor.attack.poison import make_triggered, poison_dataset
 from trajbackdoor.attack.triggers import TRIGGERS
 from trajbackdoor.data.dataset import load_dataset
 
 T = TypeVar("T")
-
-
-def bench_dataset() -> Path:
-    if len(sys.argv) > 1:
-        return Path(sys.argv[1])
-    root = Path(os.environ.get("TRAJBACKDOOR_BENCH_DIR", "/tmp/trajbackdoor-bench"))
-    path = root / "sumo-grid-paper"
-    if not path.exists():
-        from trajbackdoor.data.sumo import simulate_dataset, split_minutes
-
-        root.mkdir(parents=True, exist_ok=True)
-        print(f"simulating {path} (paper preset, once) ...", flush=True)
-        simulate_dataset(path, network="grid", minutes=split_minutes("grid", preset="paper"), seed=0)
-    return path
 
 
 def timed(call: Callable[..., T], *args: Any, **kwargs: Any) -> tuple[T, float, float]:
@@ -49,7 +36,7 @@ def timed(call: Callable[..., T], *args: Any, **kwargs: Any) -> tuple[T, float, 
 
 
 def main() -> None:
-    path = bench_dataset()
+    path = simulated_dataset("paper", sys.argv[1] if len(sys.argv) > 1 else None)
     dataset = load_dataset(path)
     train = dataset.split_indices("train")
     test = dataset.split_indices("test")

@@ -14,15 +14,14 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import time
 from pathlib import Path
 from typing import Any
 
+from common import simulated_dataset
 from trajbackdoor.attack import poison_dataset
 from trajbackdoor.attack.plausibility import Limits
 from trajbackdoor.data.dataset import load_dataset
-from trajbackdoor.data.sumo import simulate_dataset, split_minutes
 from trajbackdoor.diagnostics import trigger_sensitivity
 from trajbackdoor.evaluation import evaluate_backdoor
 from trajbackdoor.training import TrainConfig, train
@@ -41,15 +40,6 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
-def bench_dataset() -> Path:
-    root = Path(os.environ.get("TRAJBACKDOOR_BENCH_DIR", "/tmp/trajbackdoor-bench"))
-    path = root / "sumo-demo"
-    if not path.exists():
-        root.mkdir(parents=True, exist_ok=True)
-        simulate_dataset(path, minutes=split_minutes("grid", preset="demo"), seed=0)
-    return path
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("data", nargs="?", type=Path)
@@ -60,7 +50,7 @@ def main() -> None:
     parser.add_argument("--variant", action="append", choices=sorted(VARIANTS), help="default: all")
     parser.add_argument("--out", type=Path, default=None, help="default: beside the dataset")
     args = parser.parse_args()
-    clean = args.data or bench_dataset()
+    clean = simulated_dataset("demo", args.data)
     out = args.out or clean.parent / f"backdoor-learning-{args.trigger}-{args.response}-{args.ratio:g}"
     out.mkdir(parents=True, exist_ok=True)
     for name in args.variant or list(VARIANTS):

@@ -20,23 +20,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from common import simulated_dataset
 from trajbackdoor.data.dataset import Dataset, load_dataset
 from trajbackdoor.defenses.base import load_defenses, run_defense
 from trajbackdoor.defenses.evaluator import evaluate_report
-
-
-def bench_dataset(path: str | None) -> Path:
-    if path:
-        return Path(path)
-    root = Path(os.environ.get("TRAJBACKDOOR_BENCH_DIR", "/tmp/trajbackdoor-bench"))
-    dataset = root / "sumo-grid-paper"
-    if not dataset.exists():
-        from trajbackdoor.data.sumo import simulate_dataset, split_minutes
-
-        root.mkdir(parents=True, exist_ok=True)
-        print(f"simulating {dataset} (paper preset, once) ...", flush=True)
-        simulate_dataset(dataset, network="grid", minutes=split_minutes("grid", preset="paper"), seed=0)
-    return dataset
 
 
 def _fmt(value: object) -> str:
@@ -74,7 +61,7 @@ def main() -> None:
     parser.add_argument("--responses", default="brake,curve")
     parser.add_argument("--no-clustering-on-poisoned", action="store_true", help="cluster the clean split only")
     args = parser.parse_args()
-    path = bench_dataset(args.dataset)
+    path = simulated_dataset("paper", args.dataset)
     load_defenses()  # import the defense modules (torch, via masking) before any timing
     clean = load_dataset(path)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()

@@ -11,24 +11,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import tempfile
 import time
 from pathlib import Path
 
+from common import simulated_dataset
 from trajbackdoor.data.dataset import load_dataset
-from trajbackdoor.data.sumo import simulate_dataset, split_minutes
 from trajbackdoor.evaluation import evaluate_run
 from trajbackdoor.training import TrainConfig, train
-
-
-def bench_dataset() -> Path:
-    root = Path(os.environ.get("TRAJBACKDOOR_BENCH_DIR", "/tmp/trajbackdoor-bench"))
-    path = root / "sumo-demo"
-    if not path.exists():
-        root.mkdir(parents=True, exist_ok=True)
-        simulate_dataset(path, minutes=split_minutes("grid", preset="demo"), seed=0)
-    return path
 
 
 def main() -> None:
@@ -38,7 +28,7 @@ def main() -> None:
     parser.add_argument("--limit-train", type=int, default=None)
     parser.add_argument("--limit-val", type=int, default=1000)
     args = parser.parse_args()
-    data = args.data or bench_dataset()
+    data = simulated_dataset("demo", args.data)
     dataset = load_dataset(data)
     print(f"data {data}: {dataset.info.get('splits')}")
     runs = {
