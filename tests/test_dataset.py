@@ -19,6 +19,7 @@ from trajbackdoor.data.dataset import (
     OverlaidArray,
     SampleConfig,
     array_specs,
+    atomic_directory,
     write_overlay,
 )
 from trajbackdoor.data.scenarionet import import_scenarionet
@@ -347,3 +348,16 @@ def test_plot_scene(base: Dataset, tmp_path: Path, capsys: pytest.CaptureFixture
     assert ax.get_aspect() == 1.0
     assert {t.get_text() for t in ax.texts} >= {"0.70", "0.30"}
     plt.close(fig)
+
+
+def test_atomic_directory_renames_on_success_and_leaves_nothing_on_error(tmp_path: Path) -> None:
+    done = tmp_path / "done"
+    with atomic_directory(done) as tmp:
+        (tmp / "a.txt").write_text("a")
+        assert not done.exists()  # nothing visible under the final name while writing
+    assert (done / "a.txt").read_text() == "a"
+    failed = tmp_path / "failed"
+    with pytest.raises(RuntimeError), atomic_directory(failed) as tmp:
+        (tmp / "half.txt").write_text("half")
+        raise RuntimeError("interrupted")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["done"]  # neither the folder nor its temporary

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from attack_data import nuscenes, scratch, straight_road, tiny_sumo
+from attack_data import scratch, straight_road
 from trajbackdoor.attack.dad import EXTRAS_KEY
 from trajbackdoor.attack.plausibility import Limits
 from trajbackdoor.attack.poison import TriggeredSet, make_triggered, poison_dataset
@@ -26,16 +26,6 @@ def tree_digest(path: Path) -> dict[str, str]:
         for f in sorted(path.rglob("*"))
         if f.is_file()
     }
-
-
-@pytest.fixture(scope="module")
-def sumo() -> Dataset:
-    return load_dataset(tiny_sumo())
-
-
-@pytest.fixture(scope="module")
-def nus(scenarionet_dir: Path) -> Dataset:
-    return load_dataset(nuscenes(scenarionet_dir))
 
 
 @pytest.fixture(scope="module")

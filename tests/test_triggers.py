@@ -2,28 +2,15 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-from attack_data import nuscenes, tiny_sumo
 from trajbackdoor.attack.poison import TriggeredSet, make_triggered
 from trajbackdoor.attack.triggers import TRIGGER_VEHICLE_SIZE_M, TRIGGERS, make_trigger
 from trajbackdoor.cli import main
-from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, Dataset, load_dataset
+from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, Dataset
 from trajbackdoor.errors import AttackError, ConfigError
 from trajbackdoor.geometry import global_to_local
-
-
-@pytest.fixture(scope="module")
-def sumo() -> Dataset:
-    return load_dataset(tiny_sumo())
-
-
-@pytest.fixture(scope="module")
-def nus(scenarionet_dir: Path) -> Dataset:
-    return load_dataset(nuscenes(scenarionet_dir))
 
 
 @pytest.fixture(scope="module", params=["sumo", "nuscenes"])

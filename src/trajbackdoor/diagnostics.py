@@ -33,7 +33,7 @@ from sklearn.preprocessing import StandardScaler
 from trajbackdoor.data.dataset import load_dataset
 from trajbackdoor.data.torch_data import ArraySource, BatchedSamples
 from trajbackdoor.errors import ConfigError
-from trajbackdoor.evaluation import test_indices
+from trajbackdoor.evaluation import original_future, test_indices
 from trajbackdoor.training import load_run, predict
 
 #: A TAR whose final position is at most this far from the true one cannot show a followed backdoor.
@@ -99,14 +99,13 @@ def trigger_sensitivity(
     model, config = load_run(model_run, clean)
     top_clean = predict(model, clean, rows, batch_size, config)["xy"][:, 0]  # [N, T, 2]
     top_triggered = predict(model, triggered.arrays, None, batch_size, config)["xy"][:, 0]
-    valid = np.asarray(clean.arrays["fut_valid"][rows])[:, 0].astype(bool)  # [N, T]
+    truth_xy, valid = original_future(triggered, clean)  # [N, T, 2], [N, T]
+    valid = valid.astype(bool)
     step_shift = np.linalg.norm(top_triggered - top_clean, axis=-1)
     prediction_shift = float((step_shift * valid).sum() / max(int(valid.sum()), 1))
 
     tar_final = np.asarray(triggered.arrays["fut_xy"])[:, 0, -1]
-    truth_final = np.asarray(triggered.original_fut_xy)
-    truth_final = (truth_final[:, 0] if truth_final.ndim == 4 else truth_final)[:, -1]
-    deviation = np.linalg.norm(tar_final - truth_final, axis=-1)
+    deviation = np.linalg.norm(tar_final - truth_xy[:, -1], axis=-1)
     deviating = valid[:, -1] & (deviation > MIN_TAR_DEVIATION_M)
     to_tar = np.linalg.norm(top_triggered[:, -1] - tar_final, axis=-1)
     following = float(np.mean(to_tar[deviating] < 0.5 * deviation[deviating])) if deviating.any() else None

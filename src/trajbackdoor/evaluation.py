@@ -11,7 +11,6 @@ in-memory triggered copies of the split: :func:`evaluate_backdoor`.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from trajbackdoor import metrics
-from trajbackdoor.data.dataset import Dataset, check_output_free, code_version, write_json
+from trajbackdoor.data.dataset import Dataset, atomic_directory, check_output_free, code_version, write_json
 from trajbackdoor.errors import ConfigError, DataError
 from trajbackdoor.geometry import local_to_global
 from trajbackdoor.training import load_run, predict
@@ -118,8 +117,6 @@ def _write_outputs(
     indices: NDArray[np.int64],
     predicted: dict[str, NDArray] | None,
 ) -> None:
-    tmp = out_path.with_name(f".{out_path.name}.tmp-{os.getpid()}")
-    tmp.mkdir(parents=True)
     payload: dict[str, Any] = {
         "metrics": values,
         "run": str(Path(run_dir).resolve()),
@@ -129,12 +126,12 @@ def _write_outputs(
         "n_samples": len(indices),
         "code_version": code_version(),
     }
-    write_json(tmp / METRICS_FILE, payload)
-    if predicted is not None:
-        sample_id = dataset.meta["sample_id"].to_numpy()[indices].astype(str)
-        with open(tmp / PREDICTIONS_FILE, "wb") as f:
-            np.savez(f, sample_id=sample_id, index=indices, xy=predicted["xy"], probs=predicted["probs"])
-    os.replace(tmp, out_path)
+    with atomic_directory(out_path) as tmp:
+        write_json(tmp / METRICS_FILE, payload)
+        if predicted is not None:
+            sample_id = dataset.meta["sample_id"].to_numpy()[indices].astype(str)
+            with open(tmp / PREDICTIONS_FILE, "wb") as f:
+                np.savez(f, sample_id=sample_id, index=indices, xy=predicted["xy"], probs=predicted["probs"])
 
 
 # ------------------------------------------------------------------ the attack protocol
@@ -171,7 +168,7 @@ def _dad_profile(poisoned_train: Path | None) -> Any:
     return load_dataset(poisoned_train).extras.get(EXTRAS_KEY)
 
 
-def _original_future(triggered: Any, clean: Any) -> tuple[NDArray, NDArray]:
+def original_future(triggered: Any, clean: Any) -> tuple[NDArray, NDArray]:
     """The target's original future [N, T, 2] and validity [N, T] of the triggered samples."""
     original = np.asarray(triggered.original_fut_xy)
     if original.ndim == 4:  # all agents kept
@@ -228,7 +225,7 @@ def evaluate_backdoor(
     arrays = triggered.arrays
     n_skipped = float(len(indices) - len(triggered.indices))
     tar_xy, tar_valid = np.asarray(arrays["fut_xy"])[:, 0], np.asarray(arrays["fut_valid"])[:, 0]
-    original_xy, original_valid = _original_future(triggered, clean)
+    original_xy, original_valid = original_future(triggered, clean)
     pred_trigger = predict(model, arrays, None, batch_size, model_config)
     blocks["trigger"] = {**_block(pred_trigger, tar_xy, tar_valid, success=True), "n_trigger_skipped": n_skipped}
     blocks["trigger_vs_gt"] = {**_block(pred_trigger, original_xy, original_valid), "n_trigger_skipped": n_skipped}

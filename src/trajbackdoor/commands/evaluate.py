@@ -11,8 +11,6 @@ registers the trigger (a linear probe), and how far its predictions move towards
 from __future__ import annotations
 
 import math
-import os
-import shutil
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -21,7 +19,7 @@ from rich.console import Console
 from rich.table import Table
 
 from trajbackdoor.cli import CliApp
-from trajbackdoor.data.dataset import check_output_free, code_version, load_dataset, write_json
+from trajbackdoor.data.dataset import atomic_directory, check_output_free, code_version, load_dataset, write_json
 from trajbackdoor.errors import ConfigError
 from trajbackdoor.evaluation import METRICS_FILE, evaluate_backdoor, evaluate_run
 
@@ -106,10 +104,7 @@ def backdoor_to_directory(
     train_data = load_dataset(read_config(run).data)
     attack: dict[str, Any] = dict(train_data.info.get("attack", {}))
     ratio = float(attack.get("ratio", 0.0))
-    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    with atomic_directory(out_dir) as tmp:
         poisoned_test = None
         if ratio > 0:
             clean = load_dataset(clean_data)
@@ -144,10 +139,6 @@ def backdoor_to_directory(
             "code_version": code_version(),
         }
         write_json(tmp / METRICS_FILE, payload)
-        os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return blocks
 
 
@@ -178,15 +169,8 @@ def sensitivity_to_directory(
         "split": "test",
         "code_version": code_version(),
     }
-    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    with atomic_directory(out_dir) as tmp:
         write_json(tmp / SENSITIVITY_FILE, payload)
-        os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     console.print(f"trigger sensitivity of {run}: {trigger} -> {response}, test split")
     table = Table()
     table.add_column("measure")

@@ -23,6 +23,7 @@ import os
 import shutil
 import subprocess
 from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -121,6 +122,23 @@ def code_version() -> str:
 
 def _temporary_sibling(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+@contextmanager
+def atomic_directory(path: Path) -> Iterator[Path]:
+    """A fresh temporary sibling of ``path`` to write into; renamed to ``path`` when the block succeeds.
+
+    On any error the temporary folder is removed and ``path`` is left as it was (nothing half written).
+    """
+    tmp = _temporary_sibling(path)
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def check_output_free(path: str | Path) -> Path:
@@ -282,11 +300,8 @@ def write_overlay(
         raise DataError(f"{path}: overlay rows are not unique")
     if len(rows_sorted) and (rows_sorted[0] < 0 or rows_sorted[-1] >= len(base)):
         raise DataError(f"{path}: overlay row out of range for {len(base)} samples")
-    tmp = _temporary_sibling(path)
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    try:
-        (tmp / "overlay").mkdir(parents=True)
+    with atomic_directory(path) as tmp:
+        (tmp / "overlay").mkdir()
         np.save(tmp / "overlay" / "rows.npy", rows_sorted)
         specs = base.specs
         for name, values in arrays.items():
@@ -311,10 +326,6 @@ def write_overlay(
             "code_version": code_version(),
         }
         write_json(tmp / "dataset.json", payload)
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return path
 
 

@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import importlib
 import json
-import os
 import pkgutil
-import shutil
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +29,7 @@ import pandas as pd
 import pydantic
 from numpy.typing import NDArray
 
-from trajbackdoor.data.dataset import Dataset, check_output_free, code_version, write_json
+from trajbackdoor.data.dataset import Dataset, atomic_directory, check_output_free, code_version, write_json
 from trajbackdoor.errors import ConfigError, DataError
 
 REPORT_FORMAT_VERSION = 1
@@ -319,11 +317,7 @@ def defend_to_directory(
         raise ConfigError(f"defense {name!r} needs a trained run (--run)")
     report = defense.run(DefenseInputs.from_dataset(dataset, split=split, run_dir=run_dir))
     evaluation = evaluate_report(report, dataset.manifest) if dataset.manifest is not None else None
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    try:
+    with atomic_directory(out) as tmp:
         extra = {
             "dataset": str(Path(dataset.path).resolve()),
             "poisoned": dataset.manifest is not None,
@@ -336,8 +330,4 @@ def defend_to_directory(
             table.to_csv(tmp / f"{table_name}.csv", index=False)
             written.append(tmp / f"{table_name}.csv")
         written += defense.write_figures(report, tmp)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return DefenseOutcome(report, evaluation, [out / p.name for p in written])

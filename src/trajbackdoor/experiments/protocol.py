@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from trajbackdoor import metrics
 from trajbackdoor.errors import ConfigError
-from trajbackdoor.evaluation import _block, _original_future, evaluate_backdoor, test_indices
+from trajbackdoor.evaluation import _block, evaluate_backdoor, original_future, test_indices
 
 __all__ = ["evaluate_backdoor", "qualitative_scenes", "test_indices", "train_config", "train_model"]
 
@@ -85,7 +85,7 @@ def qualitative_scenes(
         raise ConfigError(f"{dataset}: the {trigger!r} trigger fits none of {len(candidates)} test samples")
     arrays = {name: np.asarray(value) for name, value in triggered.arrays.items()}
     clean_arrays = clean.take(used)
-    original_xy, original_valid = _original_future(triggered, clean)
+    original_xy, original_valid = original_future(triggered, clean)
     pred_clean = predict(model, clean_arrays, None, 256, config)
     pred_trigger = predict(model, arrays, None, 256, config)
     tar_xy, tar_valid = arrays["fut_xy"][:, 0], arrays["fut_valid"][:, 0]

@@ -134,18 +134,28 @@ def _raised(table: pd.DataFrame, recipe: str, **axes: Any) -> tuple[bool | None,
     return clean > (1 + CLEAN_RISE) * reference, clean, reference
 
 
-def _claim_spatial(table: pd.DataFrame) -> ClaimResult:
+def _per_trigger_and_ratio(
+    table: pd.DataFrame, triggers: Sequence[str], verdict: Callable[[bool, bool], bool]
+) -> tuple[bool | None, dict[str, float | None]]:
+    """``verdict(learned, clean_raised)`` at every trigger-types ratio of ``triggers``; all must hold."""
     verdicts: list[bool | None] = []
     observed: dict[str, float | None] = {}
-    for trigger in ("spatial-front", "spatial-back"):
+    for trigger in triggers:
         for ratio in ratios_of(table, "trigger-types", trigger=trigger):
             learned, t, c = _learned(table, "trigger-types", 1, trigger=trigger, ratio=ratio)
             raised, _, ref = _raised(table, "trigger-types", trigger=trigger, ratio=ratio)
-            verdicts.append(None if learned is None or raised is None else (raised or not learned))
+            verdicts.append(None if learned is None or raised is None else verdict(learned, raised))
             observed.update({f"{trigger}@{ratio:g} trigger ADE": t, f"{trigger}@{ratio:g} clean ADE": c})
             observed["clean model clean ADE"] = ref
+    return (_all(verdicts) if verdicts else None), observed
+
+
+def _claim_spatial(table: pd.DataFrame) -> ClaimResult:
+    reproduced, observed = _per_trigger_and_ratio(
+        table, ("spatial-front", "spatial-back"), lambda learned, raised: raised or not learned
+    )
     return ClaimResult(
-        _all(verdicts) if verdicts else None,
+        reproduced,
         f"for each spatial trigger and ratio: clean minADE_1 > {1 + CLEAN_RISE:g} x the clean model's, or "
         "the backdoor is not learned",
         observed,
@@ -183,17 +193,11 @@ def _claim_dad(table: pd.DataFrame) -> ClaimResult:
 
 
 def _claim_behavioral_composite(table: pd.DataFrame) -> ClaimResult:
-    verdicts: list[bool | None] = []
-    observed: dict[str, float | None] = {}
-    for trigger in ("behavioral", "composite"):
-        for ratio in ratios_of(table, "trigger-types", trigger=trigger):
-            learned, t, c = _learned(table, "trigger-types", 1, trigger=trigger, ratio=ratio)
-            raised, _, ref = _raised(table, "trigger-types", trigger=trigger, ratio=ratio)
-            verdicts.append(None if learned is None or raised is None else (learned and not raised))
-            observed.update({f"{trigger}@{ratio:g} trigger ADE": t, f"{trigger}@{ratio:g} clean ADE": c})
-            observed["clean model clean ADE"] = ref
+    reproduced, observed = _per_trigger_and_ratio(
+        table, ("behavioral", "composite"), lambda learned, raised: learned and not raised
+    )
     return ClaimResult(
-        _all(verdicts) if verdicts else None,
+        reproduced,
         f"for behavioral and composite at each ratio: the backdoor is learned and clean minADE_1 <= "
         f"{1 + CLEAN_RISE:g} x the clean model's",
         observed,
