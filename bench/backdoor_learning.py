@@ -24,7 +24,8 @@ from trajbackdoor.attack.plausibility import Limits
 from trajbackdoor.data.dataset import load_dataset
 from trajbackdoor.diagnostics import trigger_sensitivity
 from trajbackdoor.evaluation import evaluate_backdoor
-from trajbackdoor.training import TrainConfig, train
+from trajbackdoor.run_config import TrainConfig
+from trajbackdoor.training import train
 
 #: name -> what it changes: model_options, preset, epoch_factor, trigger_params, limits (of the poisoning)
 VARIANTS: dict[str, dict[str, Any]] = {

@@ -22,7 +22,8 @@ from common import simulated_dataset
 from trajbackdoor.attack import poison_dataset
 from trajbackdoor.data.dataset import load_dataset
 from trajbackdoor.learning_curve import build_subset
-from trajbackdoor.training import TrainConfig, train
+from trajbackdoor.run_config import TrainConfig
+from trajbackdoor.training import train
 
 
 def main() -> None:

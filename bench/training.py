@@ -18,7 +18,8 @@ from pathlib import Path
 from common import simulated_dataset
 from trajbackdoor.data.dataset import load_dataset
 from trajbackdoor.evaluation import evaluate_run
-from trajbackdoor.training import TrainConfig, train
+from trajbackdoor.run_config import TrainConfig
+from trajbackdoor.training import train
 
 
 def main() -> None:

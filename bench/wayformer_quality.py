@@ -18,7 +18,8 @@ from typing import Any
 
 from trajbackdoor.data.dataset import load_dataset
 from trajbackdoor.evaluation import evaluate_run
-from trajbackdoor.training import TrainConfig, train
+from trajbackdoor.run_config import TrainConfig
+from trajbackdoor.training import train
 
 #: variant -> (model, model_options)
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {

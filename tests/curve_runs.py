@@ -16,7 +16,8 @@ from pathlib import Path
 from attack_data import scratch, tiny_sumo
 from trajbackdoor import load_dataset
 from trajbackdoor.attack import poison_dataset
-from trajbackdoor.training import TrainConfig, train
+from trajbackdoor.run_config import TrainConfig
+from trajbackdoor.training import train
 
 TINY_MODEL = {"d_model": 16, "heads": 2, "map_heads": 2, "ff": 32, "encoder_blocks": 1}
 #: the TAR parameter the data is poisoned with (not the default)

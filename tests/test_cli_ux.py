@@ -224,8 +224,9 @@ def test_plot_scene_into_a_folder(tmp_path: Path) -> None:
 
 def test_list_models_shows_every_model_its_presets_and_sizes() -> None:
     from trajbackdoor.data.dataset import SampleConfig
+    from trajbackdoor.models.base import MODELS
     from trajbackdoor.models.presets import PRESETS, WAYFORMER_PRESETS
-    from trajbackdoor.training import MODELS, TrainConfig, build_model, import_models, model_kwargs, shapes_of
+    from trajbackdoor.run_config import TrainConfig, build_model, import_models, model_kwargs, shapes_of
 
     result = _run(["list", "models"], columns=120)
     assert result.returncode == 0, result.stderr

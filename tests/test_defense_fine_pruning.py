@@ -16,8 +16,8 @@ from trajbackdoor.data.dataset import load_dataset
 from trajbackdoor.defenses.fine_pruning import fine_tune, prunable_layer, prune_units, unit_activations
 from trajbackdoor.defenses.model_access import model_arrays, predictions
 from trajbackdoor.errors import ConfigError
+from trajbackdoor.inference import load_run
 from trajbackdoor.models.baselines import build_constant_velocity
-from trajbackdoor.training import load_run
 
 __all__ = ["defense_setup", "single_thread"]  # fixtures
 

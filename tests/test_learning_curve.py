@@ -18,7 +18,8 @@ from curve_runs import CURVE_SAMPLES, LATERAL_ACCEL_MPS2, copy_run, poisoned_dat
 from trajbackdoor import cli, load_dataset
 from trajbackdoor.attack import make_triggered
 from trajbackdoor.learning_curve import COLUMNS, follow_share, subset_of_run
-from trajbackdoor.training import TrainConfig, train
+from trajbackdoor.run_config import TrainConfig
+from trajbackdoor.training import train
 
 
 def _cli(args: list[str]) -> int:

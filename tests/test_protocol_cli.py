@@ -16,7 +16,9 @@ from trajbackdoor import cli, load_dataset
 from trajbackdoor.attack import make_triggered, poison_dataset
 from trajbackdoor.diagnostics import probe_accuracy, trigger_sensitivity
 from trajbackdoor.errors import ConfigError
-from trajbackdoor.training import TrainConfig, load_run, predict, train
+from trajbackdoor.inference import load_run, predict
+from trajbackdoor.run_config import TrainConfig
+from trajbackdoor.training import train
 
 TINY_MODEL = {"d_model": 16, "heads": 2, "map_heads": 2, "ff": 32, "encoder_blocks": 1}
 

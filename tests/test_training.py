@@ -18,8 +18,10 @@ from trajbackdoor.data.sumo import simulate_dataset
 from trajbackdoor.data.torch_data import BatchSampler
 from trajbackdoor.errors import DataError, ModelError
 from trajbackdoor.evaluation import evaluate_run
+from trajbackdoor.inference import load_run, predict
 from trajbackdoor.models.base import MODELS
-from trajbackdoor.training import TrainConfig, import_models, load_run, predict, resume_run, train
+from trajbackdoor.run_config import TrainConfig, import_models
+from trajbackdoor.training import resume_run, train
 
 QUICK = {"batch_size": 32, "limit_train_samples": 96, "limit_val_samples": 64, "progress": False}
 

@@ -17,11 +17,13 @@ import torch
 from trajbackdoor import metrics
 from trajbackdoor.data.dataset import Dataset
 from trajbackdoor.errors import ConfigError, ModelError
+from trajbackdoor.inference import load_run, predict
 from trajbackdoor.models.base import MODELS, Batch
 from trajbackdoor.models.presets import WAYFORMER_PRESETS
 from trajbackdoor.models.synthetic import plausible_batch
 from trajbackdoor.models.wayformer import Wayformer, build_wayformer
-from trajbackdoor.training import TrainConfig, load_run, predict, resume_run, train
+from trajbackdoor.run_config import TrainConfig
+from trajbackdoor.training import resume_run, train
 
 SHAPES = {"max_lanes": 12, "lane_points": 10}
 QUICK = {"batch_size": 32, "limit_train_samples": 64, "limit_val_samples": 32, "progress": False}

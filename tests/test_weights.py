@@ -20,7 +20,7 @@ from trajbackdoor.attack import make_triggered
 from trajbackdoor.attack_setting import resolve_setting
 from trajbackdoor.errors import ConfigError, ModelError
 from trajbackdoor.experiments.protocol import LAST_SUFFIX, evaluate_backdoor
-from trajbackdoor.training import load_run, predict
+from trajbackdoor.inference import load_run, predict
 
 
 def _cli(args: list[str]) -> int:

@@ -156,7 +156,7 @@ def setting_of_run(
 ) -> AttackSetting:
     """The setting of the data ``run`` was trained on (else of ``data``, a poisoned dataset), options overriding."""
     from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.training import read_config
+    from trajbackdoor.run_config import read_config
 
     train_data = load_dataset(read_config(run).data)
     attack, where = recorded_attack(train_data), train_data.path

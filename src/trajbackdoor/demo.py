@@ -121,7 +121,8 @@ def _baseline_table(clean_data: Path, clean_run: Path, out: Path, console: Conso
     """The clean AutoBot-Ego next to constant velocity on the validation split."""
     from trajbackdoor.data.dataset import load_dataset
     from trajbackdoor.evaluation import evaluate_run
-    from trajbackdoor.training import TrainConfig, train
+    from trajbackdoor.run_config import TrainConfig
+    from trajbackdoor.training import train
 
     console.rule("clean model vs constant velocity (val split)")
     dataset = load_dataset(clean_data)
@@ -180,7 +181,7 @@ def _learning_curve(poisoned_run: Path, out: Path, console: Console) -> None:
     import csv
 
     from trajbackdoor.learning_curve import plot_learning_curves
-    from trajbackdoor.training import LOG_FILE
+    from trajbackdoor.run_config import LOG_FILE
 
     log = poisoned_run / LOG_FILE
     rows = list(csv.DictReader(log.open())) if log.exists() else []

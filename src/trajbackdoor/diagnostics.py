@@ -35,7 +35,7 @@ from trajbackdoor.data.dataset import load_dataset
 from trajbackdoor.data.torch_data import ArraySource, BatchedSamples
 from trajbackdoor.errors import ConfigError
 from trajbackdoor.evaluation import original_future, test_indices
-from trajbackdoor.training import load_run, predict
+from trajbackdoor.inference import load_run, predict
 
 #: A TAR whose final position is at most this far from the true one cannot show a followed backdoor.
 MIN_TAR_DEVIATION_M = 5.0

@@ -22,7 +22,7 @@ from trajbackdoor import metrics
 from trajbackdoor.data.dataset import Dataset, atomic_directory, check_output_free, code_version, write_json
 from trajbackdoor.errors import ConfigError, DataError
 from trajbackdoor.geometry import local_to_global
-from trajbackdoor.training import load_run, predict
+from trajbackdoor.inference import load_run, predict
 
 METRICS_FILE = "metrics.json"
 PREDICTIONS_FILE = "predictions.npz"
@@ -121,7 +121,7 @@ def _write_outputs(
     predicted: dict[str, NDArray] | None,
     weights: str = "best",
 ) -> None:
-    from trajbackdoor.training import weights_info
+    from trajbackdoor.inference import weights_info
 
     payload: dict[str, Any] = {
         "metrics": values,

@@ -188,7 +188,7 @@ def measure(
     model: torch.nn.Module, subset: CurveSubset, batch_size: int = 256, device: str | torch.device = "cpu"
 ) -> dict[str, float]:
     """The learning-curve columns (:data:`COLUMNS`) of ``model`` on ``subset``; the model's mode is kept."""
-    from trajbackdoor.training import predict
+    from trajbackdoor.inference import predict
 
     started = time.perf_counter()
     pred_clean = predict(model, subset.clean, None, batch_size, device=device)
@@ -222,7 +222,7 @@ def subset_of_run(run_dir: str | Path) -> CurveSubset:
     """Rebuild the subset a run's learning curve was measured on (from ``learning-curve.json``), checked."""
     from trajbackdoor.attack.plausibility import Limits
     from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.training import read_config
+    from trajbackdoor.run_config import read_config
 
     path = Path(run_dir) / SUBSET_FILE
     if not path.exists():

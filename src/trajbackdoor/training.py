@@ -1,4 +1,4 @@
-"""Training and inference: a run directory from a config, and predictions from a run.
+"""Training: a run directory from a config (loading a run and predicting with it: :mod:`trajbackdoor.inference`).
 
 ``train(config)`` fits a registered model (:data:`trajbackdoor.models.base.MODELS`) with Lightning,
 the reference's optimisation (AUTOBOT.md: Adam lr 7.5e-4, eps 1e-4, halved at epochs 10..50,
@@ -27,15 +27,13 @@ uninterrupted one.
 from __future__ import annotations
 
 import csv
-import inspect
-import json
 import logging
 import os
 import platform
 import sys
 import time
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -45,200 +43,42 @@ import numpy as np
 import torch
 import yaml
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from trajbackdoor import metrics
-from trajbackdoor.data.dataset import SPLITS, Dataset, SampleConfig, code_version, load_dataset, write_json
+from trajbackdoor.data.dataset import Dataset, code_version, load_dataset, write_json
 from trajbackdoor.data.torch_data import (
-    ArraySource,
-    BatchedSamples,
     BatchSampler,
     batch_loader,
-    describe,
-    source_length,
 )
-from trajbackdoor.defenses.masking import NOISES, noise_by_name
+from trajbackdoor.defenses.masking import noise_by_name
 from trajbackdoor.errors import ConfigError, DataError, ModelError
-from trajbackdoor.models.base import MODELS, Batch, Prediction
+from trajbackdoor.inference import predict
+from trajbackdoor.models.base import Batch, Prediction
+from trajbackdoor.run_config import (
+    CONFIG_FILE,
+    LAST_CHECKPOINT,
+    LOG_FILE,
+    MODEL_FILE,
+    RUNTIME_FIELDS,
+    VAL_METRICS,
+    WEIGHTS,
+    TrainConfig,
+    build_model,
+    config_from_mapping,
+    import_models,
+    model_kwargs,
+    read_config,
+    shapes_of,
+)
 
 # lightning 2.6.6 calls a torch 2.13 tree API that warns on every run; the warning is lightning's, not ours.
 warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
-
-#: The dataset shapes a model is built for; a dataset must match them to be evaluated.
-SHAPE_FIELDS = ("history_frames", "future_frames", "max_agents", "max_lanes", "lane_points")
-#: Validation metrics computed every epoch (the CSV log's val columns).
-VAL_METRICS = ("minADE_1", "minADE_5", "minFDE_1", "minFDE_5", "miss_rate_2m_5")
-#: Config fields that may differ when resuming (they do not change the result).
-RUNTIME_FIELDS = frozenset({"accelerator", "devices", "num_workers", "progress", "epochs"})
-
-CONFIG_FILE = "config.yaml"
-MODEL_FILE = "model.json"
-BEST_FILE = "best.pt"
-#: The weights a run keeps: the best epoch by the monitored val metric, and the last finished epoch.
-WEIGHTS = ("best", "last")
-LAST_CHECKPOINT = Path("checkpoints") / "last.ckpt"
-LOG_FILE = "log.csv"
-
-
-class TrainConfig(BaseModel):
-    """Everything that decides a training run; written resolved into the run directory."""
-
-    model_config = ConfigDict(extra="forbid", protected_namespaces=())
-
-    data: Path
-    out: Path
-    model: str = "autobot-ego"
-    preset: str = "small"
-    modes: int = Field(5, ge=1)
-    model_options: dict[str, Any] = Field(default_factory=dict)
-    epochs: int = Field(10, ge=0)
-    batch_size: int = Field(64, ge=1)
-    lr: float = Field(7.5e-4, gt=0)
-    adam_eps: float = Field(1e-4, gt=0)
-    lr_milestones: list[int] = Field(default_factory=lambda: [10, 20, 30, 40, 50])
-    lr_gamma: float = Field(0.5, gt=0)
-    grad_clip_norm: float | None = Field(5.0, gt=0)
-    seed: int = Field(0, ge=0)
-    noise: str = "none"
-    mirror: bool = False
-    mirror_probability: float = Field(0.5, ge=0, le=1)
-    monitor: str = "minADE_5"
-    train_split: str = "train"
-    val_split: str = "val"
-    limit_train_samples: int | None = Field(None, ge=1)
-    limit_val_samples: int | None = Field(None, ge=1)
-    accelerator: str = "cpu"
-    devices: int | str = 1
-    num_workers: int = Field(0, ge=0)
-    deterministic: bool = True
-    progress: bool = True
-    #: Poisoned data only: val samples of the per-epoch backdoor learning curve (0: none), and their seed
-    learning_curve_samples: int = Field(500, ge=0)
-    learning_curve_seed: int = Field(0, ge=0)
-    #: The dataset's shapes (history_frames, ...), filled in by :func:`train`.
-    shapes: dict[str, int] | None = None
-
-    @field_validator("noise")
-    @classmethod
-    def _known_noise(cls, value: str) -> str:
-        if value != "none" and value not in NOISES:
-            raise ValueError(f"unknown noise {value!r}; choose one of {['none', *NOISES]}")
-        return value
-
-    @field_validator("train_split", "val_split")
-    @classmethod
-    def _known_split(cls, value: str) -> str:
-        if value not in SPLITS:
-            raise ValueError(f"unknown split {value!r}; choose one of {list(SPLITS)}")
-        return value
-
-    @field_validator("monitor")
-    @classmethod
-    def _known_monitor(cls, value: str) -> str:
-        if value not in VAL_METRICS:
-            raise ValueError(f"monitor {value!r} is not a validation metric; choose one of {list(VAL_METRICS)}")
-        return value
-
-
-def config_from_mapping(values: Mapping[str, Any], where: str = "config") -> TrainConfig:
-    """Validate a mapping into a :class:`TrainConfig`, turning pydantic's errors into one clear line."""
-    try:
-        return TrainConfig.model_validate(dict(values))
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        field = ".".join(str(p) for p in first["loc"]) or "?"
-        raise ConfigError(f"{where}: field {field!r}: {first['msg']} (got {first.get('input')!r})") from exc
-
-
-def read_config(run_dir: str | Path) -> TrainConfig:
-    path = Path(run_dir) / CONFIG_FILE
-    if not path.exists():
-        raise ModelError(f"{path}: missing (not a training run directory)")
-    try:
-        values = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ModelError(f"{path}: not valid YAML ({exc})") from exc
-    if not isinstance(values, dict):
-        raise ModelError(f"{path}: expected a mapping")
-    return config_from_mapping(values, str(path))
 
 
 def _write_text_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     tmp.write_text(text)
     os.replace(tmp, path)
-
-
-# ------------------------------------------------------------------------------------ models
-
-
-def shapes_of(config: SampleConfig) -> dict[str, int]:
-    return {name: int(getattr(config, name)) for name in SHAPE_FIELDS}
-
-
-def model_kwargs(config: TrainConfig, shapes: Mapping[str, int]) -> dict[str, Any]:
-    """The factory keywords for ``config.model``: preset, modes, the data shapes, ``model_options``.
-
-    Keywords a factory does not take (e.g. the constant-velocity baseline has no preset) are left out.
-    """
-    if config.model not in MODELS:
-        raise ConfigError(f"unknown model {config.model!r}; choose one of {sorted(MODELS)}")
-    candidates: dict[str, Any] = {"preset": config.preset, "modes": config.modes, **shapes, **config.model_options}
-    parameters = inspect.signature(MODELS[config.model]).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
-        # a factory with **kwargs takes every keyword and ignores those it does not use
-        return candidates
-    unknown = sorted(set(config.model_options) - set(parameters))
-    if unknown:
-        raise ConfigError(f"model {config.model!r} has no option(s) {unknown}")
-    return {name: value for name, value in candidates.items() if name in parameters}
-
-
-def build_model(name: str, kwargs: Mapping[str, Any]) -> torch.nn.Module:
-    import_models()
-    if name not in MODELS:
-        raise ConfigError(f"unknown model {name!r}; choose one of {sorted(MODELS)}")
-    model = MODELS[name](**kwargs)
-    if not isinstance(model, torch.nn.Module):
-        raise ModelError(f"model factory {name!r} returned {type(model).__name__}, not a torch.nn.Module")
-    return model
-
-
-def import_models() -> None:
-    """Import the model modules so that their ``register_model`` decorators have run."""
-    import importlib
-    import pkgutil
-
-    import trajbackdoor.models as package
-
-    for info in pkgutil.iter_modules(package.__path__):
-        importlib.import_module(f"{package.__name__}.{info.name}")
-
-
-def check_compatible(shapes: Mapping[str, int] | None, source: ArraySource, run: str = "the run") -> None:
-    """Refuse data whose shapes differ from those the model was trained on (a clear :class:`ModelError`)."""
-    if shapes is None:
-        return
-    if isinstance(source, Dataset):
-        have = shapes_of(source.config)
-    else:
-        have = _shapes_of_arrays(source)
-    for name in SHAPE_FIELDS:
-        if name in have and int(have[name]) != int(shapes[name]):
-            raise ModelError(
-                f"{describe(source)}: {name} = {have[name]}, but {run} was trained with {name} = {shapes[name]}"
-            )
-
-
-def _shapes_of_arrays(arrays: Mapping[str, Any]) -> dict[str, int]:
-    out: dict[str, int] = {}
-    for name in ("hist_xy", "fut_xy", "lane_xy"):
-        if name not in arrays or np.ndim(arrays[name]) != 4:
-            raise DataError(f"in-memory samples: array {name!r} missing or not 4-dimensional")
-    out["max_agents"], out["history_frames"] = arrays["hist_xy"].shape[1:3]
-    out["future_frames"] = arrays["fut_xy"].shape[2]
-    out["max_lanes"], out["lane_points"] = arrays["lane_xy"].shape[1:3]
-    return {k: int(v) for k, v in out.items()}
 
 
 # ------------------------------------------------------------------------------------ augmentation
@@ -677,138 +517,4 @@ def _record_untrained(
     write_json(run_dir / "done.json", {"epochs": 0, "best_epoch": 0, "monitor": config.monitor, "trainable": False})
 
 
-# ------------------------------------------------------------------------------------ inference
-
-
-def weights_file(run_dir: str | Path, weights: str = "best") -> Path:
-    """The state_dict file of ``weights`` (``best`` or ``last``) of a run; a clear error when it is missing."""
-    if weights not in WEIGHTS:
-        raise ConfigError(f"--weights: unknown weights {weights!r}; use one of {list(WEIGHTS)}")
-    if not Path(run_dir).is_dir():
-        raise ModelError(f"{run_dir}: no such run directory")
-    path = Path(run_dir) / f"{weights}.pt"
-    if not path.exists():
-        if weights == "last" and (Path(run_dir) / BEST_FILE).exists():
-            raise ModelError(f"{path}: missing; this run keeps only its best weights (trained before last.pt was kept)")
-        raise ModelError(f"{path}: missing; the run has not finished an epoch (resume it with --resume)")
-    return path
-
-
-def weights_info(run_dir: str | Path, weights: str = "best") -> dict[str, Any]:
-    """What identifies ``weights`` of a run: which, the epoch (from ``<which>.json``) and the file's sha256.
-
-    Evaluations record it, so that results of weights a resumed run has since replaced are recognised.
-    """
-    import hashlib
-
-    path = weights_file(run_dir, weights)
-    record_path = path.with_suffix(".json")
-    epoch: int | None = None
-    if record_path.exists():
-        try:
-            epoch = int(json.loads(record_path.read_text())["epoch"])
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-            raise ModelError(f"{record_path}: unreadable weights record ({exc})") from exc
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    return {"weights": weights, "epoch": epoch, "sha256": digest}
-
-
-def load_run(
-    run_dir: str | Path, dataset: ArraySource | None = None, weights: str = "best"
-) -> tuple[torch.nn.Module, TrainConfig]:
-    """The model of a run with its ``best`` (default) or ``last`` weights (eval mode), and the run's config.
-
-    Reads ``best.pt`` / ``last.pt`` with ``torch.load(weights_only=True)``. Given ``dataset``, checks
-    that its shapes are those the model was trained on. Every failure is a :class:`ModelError` naming
-    the file (``last`` on a run that kept only its best weights included).
-    """
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise ModelError(f"{run_dir}: no such run directory")
-    config = read_config(run_dir)
-    info_path = run_dir / MODEL_FILE
-    if not info_path.exists():
-        raise ModelError(f"{info_path}: missing (not a training run directory)")
-    try:
-        info = json.loads(info_path.read_text())
-        name, kwargs = info["name"], dict(info["kwargs"])
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise ModelError(f"{info_path}: unreadable model description ({exc})") from exc
-    if dataset is not None:
-        check_compatible(config.shapes, dataset, str(run_dir))
-    checkpoint = weights_file(run_dir, weights)
-    try:
-        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises RuntimeError, UnpicklingError, EOFError, ... on corrupt files
-        raise ModelError(f"{checkpoint}: corrupt or unreadable checkpoint ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(state, dict):
-        raise ModelError(f"{checkpoint}: expected a state_dict, found {type(state).__name__}")
-    model = build_model(name, kwargs)
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as exc:
-        raise ModelError(f"{checkpoint}: weights do not fit model {name!r} ({str(exc).splitlines()[0]})") from exc
-    return model.eval(), config
-
-
-def predict(
-    model: torch.nn.Module,
-    data: ArraySource,
-    indices: NDArray[np.integer] | Sequence[int] | None = None,
-    batch_size: int = 256,
-    config: TrainConfig | None = None,
-    device: str | torch.device = "cpu",
-    progress: bool = False,
-) -> dict[str, NDArray]:
-    """Predictions for ``indices`` of ``data`` (a Dataset or a mapping name -> array), in that order.
-
-    Returns ``xy [N, K, T, 2]`` (float32, target frame, metres) and ``probs [N, K]``. Given the
-    run's ``config``, the data's shapes are checked against the model's first. NaN inputs raise
-    :class:`DataError` naming the array and sample.
-    """
-    if config is not None:
-        check_compatible(config.shapes, data, f"model {config.model!r}")
-    n_total = source_length(data)
-    indices = np.arange(n_total, dtype=np.int64) if indices is None else np.asarray(indices, dtype=np.int64)
-    if len(indices) and (indices.min() < 0 or indices.max() >= n_total):
-        raise DataError(f"{describe(data)}: sample index out of range for {n_total} samples")
-    samples = BatchedSamples(data)
-    sampler = BatchSampler(indices, batch_size, shuffle=False)
-    xy_parts: list[NDArray] = []
-    prob_parts: list[NDArray] = []
-    was_training = model.training
-    model.eval().to(device)
-    try:
-        with torch.inference_mode():
-            for chunk in _progress(sampler, len(sampler), progress, "predict"):
-                prediction = model(samples[chunk].to(device))
-                xy_parts.append(prediction.xy.float().cpu().numpy())
-                prob_parts.append(prediction.probs.float().cpu().numpy())
-    finally:
-        model.train(was_training)
-    if not xy_parts:
-        raise DataError(f"{describe(data)}: no samples to predict")
-    return {"xy": np.concatenate(xy_parts).astype(np.float32), "probs": np.concatenate(prob_parts).astype(np.float32)}
-
-
-def _progress(items: Iterable[Any], total: int, enabled: bool, label: str) -> Iterable[Any]:
-    if not enabled:
-        return items
-    from rich.progress import track
-
-    return track(items, total=total, description=label, transient=True)
-
-
-__all__ = [
-    "TrainConfig",
-    "TrajectoryModule",
-    "check_compatible",
-    "config_from_mapping",
-    "load_run",
-    "predict",
-    "read_config",
-    "resume_run",
-    "train",
-    "weights_file",
-    "weights_info",
-]
+__all__ = ["LOG_FILE", "TrainConfig", "TrajectoryModule", "config_from_mapping", "mirror_y", "resume_run", "train"]

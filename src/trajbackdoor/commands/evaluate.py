@@ -114,7 +114,7 @@ def register(app: CliApp) -> None:
         """Predict SPLIT with the run's best (or last) weights; write metrics.json (minADE_1, minFDE_5, ...)."""
         from trajbackdoor.commands.poison import parse_params
         from trajbackdoor.data.dataset import load_dataset
-        from trajbackdoor.training import weights_file
+        from trajbackdoor.inference import weights_file
 
         if protocol not in PROTOCOLS:
             raise ConfigError(f"--protocol: unknown protocol {protocol!r}; use one of {list(PROTOCOLS)}")
@@ -185,7 +185,7 @@ def recorded_weights(out_dir: Path) -> tuple[str | None, dict[str, Any] | None]:
 
 def stale(out_dir: Path, run: Path, weights: str) -> bool:
     """Whether ``out_dir`` holds an evaluation of ``run``'s ``weights`` that the run has since replaced."""
-    from trajbackdoor.training import weights_info
+    from trajbackdoor.inference import weights_info
 
     recorded_run, recorded = recorded_weights(out_dir)
     if recorded_run is None or Path(recorded_run) != run.resolve():
@@ -237,7 +237,7 @@ def check_baseline(run: Path, baseline_run: Path | None) -> None:
     if baseline_run is None:
         return
     from trajbackdoor.attack_setting import recorded_attack
-    from trajbackdoor.training import read_config
+    from trajbackdoor.run_config import read_config
 
     if Path(baseline_run).resolve() == Path(run).resolve():
         raise ConfigError(
@@ -276,7 +276,8 @@ def backdoor_to_directory(
     from trajbackdoor.attack_setting import AttackSetting
     from trajbackdoor.data.dataset import atomic_directory, check_output_free, code_version, load_dataset, write_json
     from trajbackdoor.evaluation import evaluate_backdoor
-    from trajbackdoor.training import read_config, weights_info
+    from trajbackdoor.inference import weights_info
+    from trajbackdoor.run_config import read_config
 
     setting = setting if setting is not None else AttackSetting(trigger, response)
     out_dir = check_output_free(out_dir)
@@ -351,7 +352,8 @@ def sensitivity_to_directory(
     from trajbackdoor.attack_setting import AttackSetting
     from trajbackdoor.data.dataset import atomic_directory, check_output_free, code_version, load_dataset, write_json
     from trajbackdoor.diagnostics import trigger_sensitivity
-    from trajbackdoor.training import read_config, weights_info
+    from trajbackdoor.inference import weights_info
+    from trajbackdoor.run_config import read_config
 
     setting = setting if setting is not None else AttackSetting(trigger, response)
     out_dir = check_output_free(out_dir)
@@ -409,8 +411,8 @@ def learning_curve_to_directory(
 ) -> dict[str, Any]:
     """The learning-curve measures of ``run``'s ``weights`` on its recorded subset, written to ``out_dir``."""
     from trajbackdoor.data.dataset import atomic_directory, check_output_free, code_version, write_json
+    from trajbackdoor.inference import load_run, weights_info
     from trajbackdoor.learning_curve import measure, subset_of_run
-    from trajbackdoor.training import load_run, weights_info
 
     out_dir = check_output_free(out_dir)
     subset = subset_of_run(run)

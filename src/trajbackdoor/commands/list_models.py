@@ -33,7 +33,8 @@ def register(app: CliApp) -> None:
 
         from trajbackdoor.data.dataset import SampleConfig
         from trajbackdoor.models import presets
-        from trajbackdoor.training import MODELS, TrainConfig, build_model, import_models, model_kwargs, shapes_of
+        from trajbackdoor.models.base import MODELS
+        from trajbackdoor.run_config import TrainConfig, build_model, import_models, model_kwargs, shapes_of
 
         import_models()
         shapes = shapes_of(SampleConfig())

@@ -63,7 +63,8 @@ def register(app: CliApp) -> None:
         """Train with Adam (lr 7.5e-4, eps 1e-4, halved at epochs 10-50, grad-norm clip 5), best by val minADE."""
         import logging
 
-        from trajbackdoor.training import config_from_mapping, resume_run, train
+        from trajbackdoor.run_config import config_from_mapping
+        from trajbackdoor.training import resume_run, train
 
         # after lightning is imported (it sets its own level then): no GPU/TPU banner, logger tip or "fit stopped"
         logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)

@@ -163,7 +163,7 @@ class FinePruning(Defense):
     def run(self, inputs: DefenseInputs) -> DefenseReport:
         from trajbackdoor.defenses.evaluator import evaluation_inputs, prediction_metrics
         from trajbackdoor.defenses.model_access import model_arrays, predictions
-        from trajbackdoor.training import load_run
+        from trajbackdoor.inference import load_run
 
         options = self.options
         assert isinstance(options, FinePruningOptions)

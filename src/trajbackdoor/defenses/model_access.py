@@ -20,8 +20,8 @@ from numpy.typing import NDArray
 
 from trajbackdoor.data.torch_data import ArraySource, BatchedSamples, BatchSampler, source_length, take_arrays
 from trajbackdoor.errors import ConfigError
+from trajbackdoor.inference import predict
 from trajbackdoor.models.base import BATCH_ARRAYS, Batch
-from trajbackdoor.training import predict
 
 #: Default samples per forward pass.
 BATCH_SIZE = 256

@@ -80,7 +80,7 @@ class EmbeddingDefense(Defense):
 
     def run(self, inputs: DefenseInputs) -> DefenseReport:
         from trajbackdoor.defenses.model_access import embeddings
-        from trajbackdoor.training import load_run
+        from trajbackdoor.inference import load_run
 
         options = self.options
         assert isinstance(options, EmbeddingOptions)

@@ -234,7 +234,7 @@ class TestTimeDefense(Defense):
 
     def run(self, inputs: DefenseInputs) -> DefenseReport:
         from trajbackdoor.defenses.evaluator import test_time_report
-        from trajbackdoor.training import load_run
+        from trajbackdoor.inference import load_run
 
         if inputs.run_dir is None:
             raise ConfigError(f"defense {self.name!r} needs a trained run (--run)")

@@ -90,7 +90,7 @@ def train_kind(ctx: NodeContext) -> dict[str, Any]:
     """Train the node's model; a run left by a killed attempt (its work directory is kept) resumes from its
     last checkpoint, so the result is the same as an uninterrupted one's."""
     from trajbackdoor.experiments.protocol import train_model
-    from trajbackdoor.training import LAST_CHECKPOINT
+    from trajbackdoor.run_config import LAST_CHECKPOINT
 
     out = ctx.workdir / "run"
     resume = (out / LAST_CHECKPOINT).exists()

@@ -48,7 +48,7 @@ def evaluate_backdoor(
     from trajbackdoor.attack_setting import AttackSetting, recorded_attack, resolve_setting
     from trajbackdoor.data.dataset import load_dataset
     from trajbackdoor.errors import ModelError
-    from trajbackdoor.training import weights_info
+    from trajbackdoor.inference import weights_info
 
     setting = AttackSetting(trigger, response)
     if poisoned_train is not None:
@@ -90,8 +90,8 @@ def train_model(data: Path, config: Mapping[str, Any], out: Path, threads: int, 
 
 
 def train_config(data: Path, config: Mapping[str, Any], out: Path) -> Any:
-    """The :class:`~trajbackdoor.training.TrainConfig` of a train node's config."""
-    from trajbackdoor.training import TrainConfig
+    """The :class:`~trajbackdoor.run_config.TrainConfig` of a train node's config."""
+    from trajbackdoor.run_config import TrainConfig
 
     model = dict(config["model"])
     values = {
@@ -137,7 +137,7 @@ def qualitative_scenes(
     from trajbackdoor.attack import make_triggered
     from trajbackdoor.attack_setting import setting_of_run
     from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.training import load_run, predict
+    from trajbackdoor.inference import load_run, predict
 
     clean = load_dataset(dataset)
     model, config = load_run(model_run, clean)
