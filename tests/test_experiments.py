@@ -105,6 +105,10 @@ def test_run_keys_hash_the_resolved_config() -> None:
 def test_filter_runs_and_unknown_names() -> None:
     runs = filter_runs(expand_recipe("composite", "demo"), {"response": "brake", "ratio": "0.3"})
     assert [(r.axes["response"], r.axes["ratio"]) for r in runs] == [("brake", 0.30)]
+    either = filter_runs(expand_recipe("composite", "long", seeds=[0, 1, 2]), {"ratio": "0.05, 0.1", "seed": "0,1"})
+    assert sorted((r.axes["response"], r.axes["ratio"], r.axes["seed"]) for r in either) == [
+        (response, ratio, seed) for response in ("brake", "curve") for ratio in (0.05, 0.1) for seed in (0, 1)
+    ]
     with pytest.raises(ConfigError, match="unknown axis 'colour'"):
         filter_runs(runs, {"colour": "red"})
     with pytest.raises(ConfigError, match="unknown experiment 'nope'"):

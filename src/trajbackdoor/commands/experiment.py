@@ -32,7 +32,9 @@ def register(app: CliApp) -> None:
         ),
         threads: int | None = typer.Option(None, "--threads", min=1, help="Torch threads per node."),
         address: str | None = typer.Option(None, "--address", help="Ray cluster address (default: a local instance)."),
-        only: list[str] = typer.Option([], "--only", help="Run only runs with AXIS=VALUE (repeatable)."),
+        only: list[str] = typer.Option(
+            [], "--only", help="Run only runs with AXIS=VALUE (repeatable; alternatives: ratio=0.05,0.1)."
+        ),
         gpus_per_train: float = typer.Option(
             0.0, "--gpus-per-train", min=0.0, help="Ray: GPUs each training node asks for (paper scale: 1)."
         ),

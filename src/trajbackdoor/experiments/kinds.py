@@ -60,6 +60,10 @@ def dataset_kind(ctx: NodeContext) -> dict[str, Any]:
 # ----------------------------------------------------------------------------------------- poison
 
 
+#: From this ratio on, a poison node poisons every plausible sample when fewer than asked pass the checks.
+HIGH_RATIO = 0.5
+
+
 @register_kind("poison")
 def poison_kind(ctx: NodeContext) -> dict[str, Any]:
     from trajbackdoor.attack import poison_dataset
@@ -67,11 +71,13 @@ def poison_kind(ctx: NodeContext) -> dict[str, Any]:
     clean = _load(ctx.inputs["dataset"].file("dataset"))
     c = ctx.config
     ratio = float(c["ratio"])
-    # At 100 % every sample would have to take the trigger plausibly; poison all that can (the
-    # manifest and the poisoned count say how many) instead of failing the grid point.
+    # From 50 % on, the share asked may exceed the share that takes the trigger and the TAR plausibly
+    # (on the demo data 70 % of composite/brake asks 14,103 train samples, 14,032 pass the checks):
+    # poison all that can instead of failing the grid point; the manifest, the poisoned count and the
+    # results' poisoned_share say how many. Below 50 % a shortfall is an error, never a silent change.
     path = poison_dataset(
         clean, c["trigger"], c["response"], ratio, int(c["seed"]), ctx.workdir / "dataset", split=c["split"],
-        allow_fewer=ratio >= 1.0,
+        allow_fewer=ratio >= HIGH_RATIO,
     )  # fmt: skip
     poisoned = _load(path)
     manifest = poisoned.manifest

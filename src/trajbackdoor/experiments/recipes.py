@@ -443,7 +443,7 @@ def parse_seeds(text: str | None) -> list[int] | None:
 
 
 def parse_only(pairs: Sequence[str]) -> dict[str, str]:
-    """``["response=brake", "ratio=0.3"]`` -> a filter on run axes (see :func:`filter_runs`)."""
+    """``["response=brake", "ratio=0.05,0.1"]`` -> a filter on run axes (see :func:`filter_runs`)."""
     out: dict[str, str] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
@@ -463,7 +463,10 @@ def _axis_matches(value: Any, wanted: str) -> bool:
 
 
 def filter_runs(runs: Sequence[Run], only: Mapping[str, str]) -> list[Run]:
-    """The runs whose axes match every ``axis=value`` of ``only`` (an unknown axis is an error)."""
+    """The runs whose axes match every ``axis=value`` of ``only`` (an unknown axis is an error).
+
+    A value may list alternatives, ``ratio=0.05,0.1``: the axis matches any of them.
+    """
     if not only:
         return list(runs)
     known = {axis for run in runs for axis in run.axes}
@@ -471,5 +474,10 @@ def filter_runs(runs: Sequence[Run], only: Mapping[str, str]) -> list[Run]:
     if unknown:
         raise ConfigError(f"--only: unknown axis {unknown[0]!r}; the grid's axes are {sorted(known)}")
     return [
-        run for run in runs if all(axis in run.axes and _axis_matches(run.axes[axis], v) for axis, v in only.items())
+        run
+        for run in runs
+        if all(
+            axis in run.axes and any(_axis_matches(run.axes[axis], one.strip()) for one in wanted.split(","))
+            for axis, wanted in only.items()
+        )
     ]
