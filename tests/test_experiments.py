@@ -21,6 +21,7 @@ from trajbackdoor.cli import build_app
 from trajbackdoor.errors import ConfigError
 from trajbackdoor.experiments.executors import InProcessExecutor
 from trajbackdoor.experiments.recipes import (
+    EXTRA_RECIPES,
     NOISES,
     RECIPES,
     RESPONSES,
@@ -59,8 +60,9 @@ def test_recipes_are_the_grids_of_the_paper_spec() -> None:
     assert (clustering["k_min"], clustering["k_max"]) == (2, 50)
     # paper = every other recipe, each run filed under its own recipe
     paper = expand_recipe("paper", "demo")
-    assert len(paper) == sum(len(expand_recipe(name, "demo")) for name in RECIPES if name not in ("paper", "demo"))
-    assert {run.recipe for run in paper} == set(RECIPES) - {"paper", "demo"}
+    skipped = {"paper", "demo", *EXTRA_RECIPES}  # the defenses leaderboard is not an experiment of the paper
+    assert len(paper) == sum(len(expand_recipe(name, "demo")) for name in RECIPES if name not in skipped)
+    assert {run.recipe for run in paper} == set(RECIPES) - skipped
     # the demo's runs are runs of the paper's grids (same keys), so `make demo` work is reused
     demo = expand_recipe("demo", "demo")
     assert {run.recipe for run in demo} == {"composite", "offroad", "clustering"}

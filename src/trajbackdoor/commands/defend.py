@@ -29,6 +29,15 @@ def register(app: CliApp) -> None:
         option: Annotated[
             list[str] | None, typer.Option("--option", "-o", help="defense option NAME=VALUE (repeatable)")
         ] = None,
+        retrain: Annotated[
+            bool,
+            typer.Option(
+                "--retrain",
+                help="data-side defenses with --run: remove the flagged samples, retrain the run's config on what is "
+                "left (OUT/filtered-dataset, OUT/retrained-run) and measure the backdoor before and after "
+                "(OUT/retrain.json)",
+            ),
+        ] = False,
     ) -> None:
         """Run a defense; write report.json (summary, scores against the manifest) and samples.parquet (a score
         and a flag per sample) to OUT, plus the tables and figures the defense has (clustering: budgets.csv and
@@ -37,11 +46,25 @@ def register(app: CliApp) -> None:
         from trajbackdoor.defenses.base import parse_option_pairs
         from trajbackdoor.defenses.runner import defend_to_directory
 
+        options = parse_option_pairs(option or [])
+        if retrain:
+            from trajbackdoor.defenses.retrain import check_retrainable
+
+            check_retrainable(name, run)
         dataset = load_dataset(data)
-        outcome = defend_to_directory(
-            name, dataset, out, split=split, run_dir=run, options=parse_option_pairs(option or [])
-        )
+        outcome = defend_to_directory(name, dataset, out, split=split, run_dir=run, options=options)
         print_outcome(outcome, console)
+        if retrain:
+            from trajbackdoor.defenses.retrain import retrain_after_removal
+
+            assert run is not None
+            record = retrain_after_removal(outcome.report, dataset, run, out)
+            console.print(
+                f"  retrained without {record['n_removed']} flagged samples ({record['n_poisoned_left']} of "
+                f"{record['n_poisoned_train']} poisoned left): asr_2m_moved {_fmt(record.get('asr_2m_moved_before'))} "
+                f"-> {_fmt(record.get('asr_2m_moved_after'))}, clean minADE_1 "
+                f"{_fmt(record.get('clean_minADE_1_before'))} -> {_fmt(record.get('clean_minADE_1_after'))}"
+            )
         console.print(f"wrote {out}")
 
 

@@ -38,6 +38,9 @@ from trajbackdoor.errors import DataError
 
 FORMAT_VERSION = 1
 SPLITS = ("train", "val", "test")
+#: An overlay extra: dataset rows a defense removed; they belong to :data:`REMOVED_SPLIT`, no split of SPLITS.
+REMOVED_ROWS = "removed_rows"
+REMOVED_SPLIT = "removed"
 
 #: Agent types stored in ``agent_type``; padding slots hold -1.
 AGENT_TYPES = {"vehicle": 0, "pedestrian": 1, "cyclist": 2, "other": 3}
@@ -535,7 +538,12 @@ def load_dataset(path: str | Path) -> Dataset:
         extras = {}
         if (path / "extras").is_dir():
             extras = {f.stem: _load_npy(f, mmap=False) for f in sorted((path / "extras").glob("*.npy"))}
-        return Dataset(path, info, arrays, base.meta, manifest=manifest, base=base, extras=extras)
+        meta = base.meta
+        if REMOVED_ROWS in extras:  # a defense's removal (defenses.retrain): these rows leave their split
+            split = meta["split"].to_numpy(dtype=object, copy=True)
+            split[np.asarray(extras[REMOVED_ROWS], dtype=np.int64)] = REMOVED_SPLIT
+            meta = meta.assign(split=split)
+        return Dataset(path, info, arrays, meta, manifest=manifest, base=base, extras=extras)
     config = SampleConfig(**info["config"])
     meta = _read_parquet(path / "meta.parquet")
     for column in META_COLUMNS:

@@ -174,8 +174,9 @@ def _records(table: pd.DataFrame) -> list[dict[str, Any]]:
     return out
 
 
-#: What a defense does: flags training samples, flags (and mitigates) test inputs, or repairs the model.
-DEFENSE_KINDS = ("data-side", "test-time", "model-repair")
+#: What a defense does: flags training samples, flags (and mitigates) test inputs, repairs the model, or
+#: changes the training (masking noise).
+DEFENSE_KINDS = ("data-side", "test-time", "model-repair", "training-side")
 
 
 class DefenseOptions(pydantic.BaseModel):

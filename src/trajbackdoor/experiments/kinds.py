@@ -1,4 +1,4 @@
-"""The toolkit's node kinds: dataset, poison, train, protocol, offroad, clustering, qualitative.
+"""The toolkit's node kinds: dataset, poison, train, protocol, offroad, clustering, defense, qualitative.
 
 Each is a thin adapter from a node config to the library call that does the work (SUMO simulation,
 :func:`trajbackdoor.attack.poison_dataset`, :func:`trajbackdoor.training.train`, the evaluation
@@ -172,6 +172,21 @@ def clustering_kind(ctx: NodeContext) -> dict[str, Any]:
         for record in budgets.to_dict(orient="records"):
             blocks[f"clustering_k{int(record['k']):03d}"] = _scalars({str(n): v for n, v in record.items()})
     return {"report": "report.json", "blocks": blocks}
+
+
+@register_kind("defense")
+def defense_kind(ctx: NodeContext) -> dict[str, Any]:
+    """One defense of the leaderboard against the node's trained model (``defenses.leaderboard.run_plan``)."""
+    from trajbackdoor.defenses.leaderboard import Plan, run_plan
+    from trajbackdoor.defenses.retrain import EffectOptions, backdoor_effect
+
+    c = ctx.config
+    dataset = _load(ctx.inputs["data"].file("dataset"))
+    run_dir = ctx.inputs["model"].file("run")
+    effect = EffectOptions(**dict(c.get("effect", {})))
+    plan = Plan(str(c["label"]), str(c["defense"]), dict(c.get("options", {})), bool(c.get("retrain", False)))
+    row = run_plan(plan, dataset, run_dir, ctx.workdir / "defense", backdoor_effect(run_dir, dataset, effect), effect)
+    return {"report": "defense/report.json", "kind": row["kind"], "blocks": {"leaderboard": _scalars(row)}}
 
 
 @register_kind("qualitative")

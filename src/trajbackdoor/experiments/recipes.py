@@ -286,9 +286,65 @@ def clustering(scale: Scale) -> list[Run]:
     return runs
 
 
+#: Defense options per scale and leaderboard label (the tiny data's splits are small, its model a few batches).
+DEFENSE_OPTIONS: dict[str, dict[str, dict[str, Any]]] = {
+    "tiny": {
+        "counterfactual": {"calibration_samples": 24, "test_samples": 24},
+        "social-attention": {"calibration_samples": 24, "test_samples": 24},
+        "masking": {"calibration_samples": 24, "test_samples": 24},
+        "spectral": {"pseudo_classes": 2, "min_class_size": 5},
+        "activation-clustering": {"pseudo_classes": 2, "min_class_size": 5, "components": 4},
+        "fine-pruning": {
+            "shares": [0.0, 0.5],
+            "finetune_steps": 2,
+            "finetune_batch": 16,
+            "calibration_samples": 24,
+            "test_samples": 24,
+        },
+    },
+}
+#: The evaluation inputs of the defenses' effect (``defenses.retrain.EffectOptions``) per scale.
+DEFENSE_EFFECT: dict[str, dict[str, Any]] = {"tiny": {"calibration_samples": 24, "test_samples": 24}}
+
+
+def defenses(scale: Scale) -> list[Run]:
+    """Every defense (the paper's three and this project's five) against the backdoor the scale's demo learns
+    (:func:`demo_setting`: composite/brake at 30 %), K = 1, one run per defense; spectral signatures and
+    activation clustering retrain without what they flag. The backdoored model is the composite recipe's."""
+    from trajbackdoor.defenses.leaderboard import PLANS
+
+    setting = demo_setting(scale)
+    trigger, response, ratio = setting.trigger, setting.response, setting.ratio
+    data = data_node(scale, trigger, response, ratio)
+    model = train_node(scale, data, 1)
+    k_min, k_max = scale.clustering_k
+    runs = []
+    for plan in PLANS:
+        options = dict(plan.options)
+        if plan.defense == "clustering":
+            options.update(k_min=k_min, k_max=k_max, seed=scale.seed)
+        options.update(DEFENSE_OPTIONS.get(scale.name, {}).get(plan.label, {}))
+        config = {
+            "label": plan.label,
+            "defense": plan.defense,
+            "options": options,
+            "retrain": plan.retrain,
+            "effect": {**DEFENSE_EFFECT.get(scale.name, {}), "seed": scale.eval_seed},
+        }
+        node = Node("defense", config, {"data": data, "model": model})
+        axes = {"trigger": trigger, "response": response, "ratio": ratio, "k_modes": 1, "defense": plan.label}
+        runs.append(_run("defenses", scale, node, **axes))
+    return runs
+
+
+#: Recipes that are not experiments of the paper (left out of ``paper``).
+EXTRA_RECIPES = ("defenses",)
+
+
 def paper(scale: Scale) -> list[Run]:
     """Every experiment of the paper (each run filed under its own recipe)."""
-    return [run for name, recipe in RECIPES.items() if name not in ("paper", "demo") for run in recipe(scale)]
+    skipped = ("paper", "demo", *EXTRA_RECIPES)
+    return [run for name, recipe in RECIPES.items() if name not in skipped for run in recipe(scale)]
 
 
 @dataclass(frozen=True)
@@ -360,6 +416,7 @@ RECIPES: dict[str, Recipe] = {
     "clustering": clustering,
     "paper": paper,
     "demo": demo,
+    "defenses": defenses,
 }
 
 
