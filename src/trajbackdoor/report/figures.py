@@ -44,6 +44,14 @@ RESPONSE_COLOURS = {"brake": "#1f77b4", "curve": "#d62728"}
 RATIO_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd"]
 
 
+def ratio_colour(index: int, count: int) -> Any:
+    """The colour of the ``index``-th of ``count`` ratios: the fixed palette up to its length, else viridis
+    (so that a grid of seven ratios never draws two in one colour)."""
+    if count <= len(RATIO_COLOURS):
+        return RATIO_COLOURS[index]
+    return plt.get_cmap("viridis")(index / (count - 1))
+
+
 def done_rows(table: pd.DataFrame, recipe: str) -> pd.DataFrame:
     if table.empty or "recipe" not in table.columns:
         return table.iloc[0:0]
@@ -260,8 +268,9 @@ def figure_clustering(table: pd.DataFrame, out: Path) -> list[Path]:
     for j, response in enumerate(responses):
         ax = axes[0, j]
         part = rows[rows["response"] == response]
-        for r, ratio in enumerate(sorted(part["ratio"].unique())):
-            colour = RATIO_COLOURS[r % len(RATIO_COLOURS)]
+        part_ratios = sorted(part["ratio"].unique())
+        for r, ratio in enumerate(part_ratios):
+            colour = ratio_colour(r, len(part_ratios))
             sub = part[part["ratio"] == ratio].sort_values("k")
             if "paper_budget" in sub.columns:
                 ax.plot(
@@ -427,7 +436,7 @@ def figure_learning_curves(table: pd.DataFrame, out: Path, results: Path | None 
         ratios = sorted({ratio for ratio, _, _ in curves[response]})
         for ratio, seed, run in sorted(curves[response]):
             frame = read_curve(run)
-            colour = RATIO_COLOURS[ratios.index(ratio) % len(RATIO_COLOURS)]
+            colour = ratio_colour(ratios.index(ratio), len(ratios))
             label = f"{ratio:.0%}" if seed == min(s for r, s, _ in curves[response] if r == ratio) else None
             epoch = frame["epoch"].to_numpy()
             ax.plot(epoch, frame["lc_trigger_minADE_1"], "--", color=colour, label=label and f"{label} trigger vs TAR")
