@@ -259,3 +259,13 @@ def test_report_html_fits_a_1280_px_window(tmp_path: Path) -> None:
     wide.write_text(page.read_text().replace("</body>", f"<p style='white-space:nowrap'>{'x' * 400}</p></body>"))
     scroll_px, viewport_px = _page_width_in_chromium(wide, tmp_path, 1280)
     assert scroll_px > viewport_px
+
+
+def test_every_ratio_of_a_grid_gets_its_own_colour() -> None:
+    from matplotlib.colors import to_hex
+
+    from trajbackdoor.report.figures import ratio_colour
+
+    for count in (2, 5, 7, 12):
+        colours = {to_hex(ratio_colour(index, count)) for index in range(count)}
+        assert len(colours) == count
