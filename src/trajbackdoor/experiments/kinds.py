@@ -67,6 +67,7 @@ HIGH_RATIO = 0.5
 @register_kind("poison")
 def poison_kind(ctx: NodeContext) -> dict[str, Any]:
     from trajbackdoor.attack import poison_dataset
+    from trajbackdoor.attack.plausibility import Limits
 
     clean = _load(ctx.inputs["dataset"].file("dataset"))
     c = ctx.config
@@ -75,9 +76,10 @@ def poison_kind(ctx: NodeContext) -> dict[str, Any]:
     # (on the demo data 70 % of composite/brake asks 14,103 train samples, 14,032 pass the checks):
     # poison all that can instead of failing the grid point; the manifest, the poisoned count and the
     # results' poisoned_share say how many. Below 50 % a shortfall is an error, never a silent change.
+    limits = Limits(**c["limits"]) if c.get("limits") else None  # the factors recipe's attacker choices
     path = poison_dataset(
         clean, c["trigger"], c["response"], ratio, int(c["seed"]), ctx.workdir / "dataset", split=c["split"],
-        allow_fewer=ratio >= HIGH_RATIO,
+        trigger_params=c.get("trigger_params"), limits=limits, allow_fewer=ratio >= HIGH_RATIO,
     )  # fmt: skip
     poisoned = _load(path)
     manifest = poisoned.manifest

@@ -52,11 +52,16 @@ class Scale:
     baseline_seed: int | None = None
     #: with several seeds, only these ratios run every seed; the others run the first (None: all do)
     multi_seed_ratios: tuple[float, ...] | None = None
+    #: the attacker's choices beyond trigger, TAR and ratio (the ``factors`` recipe): ``trigger_params``
+    #: (every poisoned split, test included) and plausibility ``limits`` (the training splits only)
+    poisoning: Mapping[str, Any] = field(default_factory=dict)
     reduced: Mapping[str, Any] = field(default_factory=dict)  # smaller grids (tiny only)
 
     def settings(self) -> dict[str, Any]:
         out = asdict(self)
         out.pop("reduced")
+        if not out["poisoning"]:  # the default: left out, so that runs keep the keys they had before it existed
+            out.pop("poisoning")
         return out
 
 
@@ -81,6 +86,8 @@ SCALES: dict[str, Scale] = {
             "masking_ratios": (0.0, 0.3),
             "masking_noises": ("none", "mask-agents"),
             "clustering_ratios": (0.3,),
+            "factors": ("reference", "loss-gaussian", "moving-targets", "trigger-closer"),
+            "factors_ratio": 0.3,
         },
     ),
     "demo": Scale(
@@ -156,7 +163,13 @@ def poison_node(
     scale: Scale, trigger: str, response: str, ratio: float, split: str = "train", seed: int | None = None
 ) -> Node:
     seed = scale.seed if seed is None else seed
-    config = {"trigger": trigger, "response": response, "ratio": float(ratio), "split": split, "seed": seed}
+    config: dict[str, Any] = {"trigger": trigger, "response": response, "ratio": float(ratio), "split": split}
+    config["seed"] = seed
+    # only when set, so that the nodes of the default attack keep their keys
+    if scale.poisoning.get("trigger_params"):
+        config["trigger_params"] = dict(scale.poisoning["trigger_params"])
+    if scale.poisoning.get("limits") and split != "test":  # which samples the attacker poisons, not the test
+        config["limits"] = dict(scale.poisoning["limits"])
     return Node("poison", config, {"dataset": dataset_node(scale)})
 
 
@@ -337,8 +350,62 @@ def defenses(scale: Scale) -> list[Run]:
     return runs
 
 
+#: What it may take to learn the composite backdoor at 5 % (issue "the paper's ratios 2/2"): one factor
+#: changed at a time against the ``long`` scale's composite/brake 5 % point, name -> changes of the scale
+#: (``dataset``, ``model``, ``train``: merged into the scale's; ``poisoning``: see :class:`Scale`).
+FACTORS: dict[str, Mapping[str, Any]] = {
+    # the point itself: the same nodes as the composite recipe's (its cached models are reused)
+    "reference": {},
+    # the paper's training-set size: the `paper` SUMO preset (32,826 samples) instead of the demo's 20,147
+    "train-size": {"dataset": {"preset": "paper"}},
+    # the paper's 1.47 M-parameter AutoBot-Ego; 30 epochs (past the first two halvings) to fit 2 cores
+    "model-size": {"model": {"preset": "paper"}, "train": {"epochs": 30}},
+    # another loss family: a Gaussian NLL of the modes instead of the Laplace one
+    "loss-gaussian": {"model": {"model_options": {"nll": "gaussian"}}},
+    # poison only samples whose TAR ends >= 5 m from the truth (moving targets: a standing one brakes to itself)
+    "moving-targets": {"poisoning": {"limits": {"min_response_deviation_m": 5.0}}},
+    # a more prominent trigger: the braking vehicle 12 m behind instead of 25 m
+    "trigger-closer": {"poisoning": {"trigger_params": {"distance_m": 12.0}}},
+    # a more prominent trigger: the braking vehicle starts at >= 10 m/s (was 3 m/s), a harder brake
+    "trigger-faster": {"poisoning": {"trigger_params": {"min_speed_mps": 10.0}}},
+}
+
+
+def with_factor(scale: Scale, changes: Mapping[str, Any]) -> Scale:
+    """``scale`` with one factor's ``changes`` (see :data:`FACTORS`); ``model_options`` merge key by key."""
+    unknown = sorted(set(changes) - {"dataset", "model", "train", "poisoning"})
+    if unknown:
+        raise ConfigError(f"factor changes {unknown} are not scale settings (dataset, model, train, poisoning)")
+    model_changes = changes.get("model", {})
+    model = {**scale.model, **model_changes}
+    model["model_options"] = {**scale.model.get("model_options", {}), **model_changes.get("model_options", {})}
+    return replace(
+        scale,
+        dataset={**scale.dataset, **changes.get("dataset", {})},
+        model=model,
+        train={**scale.train, **changes.get("train", {})},
+        poisoning={**scale.poisoning, **changes.get("poisoning", {})},
+    )
+
+
+def factors(scale: Scale) -> list[Run]:
+    """Composite/brake at 5 % with one factor changed per run: what it may take to learn the backdoor.
+
+    The factors are :data:`FACTORS`; K = 1; each run beside the clean model of its own data and model (the
+    poisoning factors share the reference's). ``--seeds`` for the spread; ``--only factor=NAME`` runs one.
+    """
+    ratio = float(scale.reduced.get("factors_ratio", 0.05))
+    runs = []
+    for name in _reduced(scale, "factors", tuple(FACTORS)):
+        varied = with_factor(scale, FACTORS[name])
+        node = protocol_node(varied, "composite", "brake", ratio, 1)
+        axes = {"trigger": "composite", "response": "brake", "ratio": ratio, "k_modes": 1, "factor": name}
+        runs.append(Run("factors", {"scale": scale.name, **axes, "seed": scale.seed}, varied.settings(), node))
+    return runs
+
+
 #: Recipes that are not experiments of the paper (left out of ``paper``).
-EXTRA_RECIPES = ("defenses",)
+EXTRA_RECIPES = ("defenses", "factors")
 
 
 def paper(scale: Scale) -> list[Run]:
@@ -417,6 +484,7 @@ RECIPES: dict[str, Recipe] = {
     "paper": paper,
     "demo": demo,
     "defenses": defenses,
+    "factors": factors,
 }
 
 
