@@ -12,6 +12,7 @@ from trajbackdoor.errors import ConfigError
 from trajbackdoor.experiments.recipes import FACTORS, expand_recipe, filter_runs, get_scale, with_factor
 from trajbackdoor.experiments.runner import load_results_table, run_recipe
 from trajbackdoor.experiments.tasks import Node
+from trajbackdoor.report.builder import build_report
 
 
 def _deps(node: Node) -> dict[str, Node]:
@@ -74,3 +75,5 @@ def test_a_trigger_factor_reaches_the_poisoned_data_and_the_protocol(tmp_path: P
         ]["distance_m"]
     assert distances[(12.0, "test")] == distances[(12.0, "train,val")] == 12.0
     assert distances[(None, "test")] == 25.0  # the reference: the default trigger
+    text = (build_report(out, tmp_path / "report") / "report.md").read_text()
+    assert "### factors" in text and "trigger-closer" in text  # the report's table has a row per factor

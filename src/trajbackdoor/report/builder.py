@@ -708,8 +708,9 @@ def render_html(sections: Sequence[Section], title: str) -> str:
 # --------------------------------------------------------------------------------- per-experiment
 
 
-PROTOCOL_RECIPES = {"trigger-types": 1, "composite": 1, "multimodal": 5, "masking": 1}
-AXES = ("trigger", "response", "ratio", "k_modes", "noise")
+PROTOCOL_RECIPES = {"trigger-types": 1, "composite": 1, "multimodal": 5, "masking": 1, "factors": 1}
+#: the axes a results table is keyed by where a grid has them (model: the model axis; factor: the factors recipe)
+AXES = ("model", "trigger", "response", "ratio", "k_modes", "noise", "factor")
 
 
 def experiment_table(table: pd.DataFrame, recipe: str) -> pd.DataFrame:
@@ -865,7 +866,9 @@ def build_sections(
     if not figures:
         sections.append(Section("text", "No experiment has finished runs yet."))
     sections.append(Section("heading", "Results per experiment", 2))
-    for recipe in ("trigger-types", "composite", "multimodal", "qualitative", "offroad", "masking", "clustering"):
+    for recipe in (
+        "trigger-types", "composite", "multimodal", "qualitative", "offroad", "masking", "clustering", "factors"
+    ):  # fmt: skip
         frame = experiment_table(table, recipe)
         if len(frame):
             sections.append(Section("heading", recipe, 3))
