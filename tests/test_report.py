@@ -16,7 +16,9 @@ from typer.testing import CliRunner
 from tiny_grid import ray_results
 from trajbackdoor.cli import build_app
 from trajbackdoor.errors import ConfigError
-from trajbackdoor.report.builder import CLAIMS, PAPER_NUMBERS, _table_rows, build_report, judge_claims
+from trajbackdoor.report.builder import build_report
+from trajbackdoor.report.claims import CLAIMS, PAPER_NUMBERS, judge_claims
+from trajbackdoor.report.document import table_rows
 from trajbackdoor.report.figures import make_figures
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -214,7 +216,7 @@ def test_tables_print_whole_number_columns_without_decimals() -> None:
     frame = pd.DataFrame(
         {"k_modes": [1.0, 5.0], "ratio": [0.05, 1.0], "budget": [105.0, float("nan")], "trigger": ["a", "b"]}
     )
-    header, body = _table_rows(frame)
+    header, body = table_rows(frame)
     assert header == ["k_modes", "ratio", "budget", "trigger"]
     assert body == [["1", "0.050", "105", "a"], ["5", "1.000", "n/a", "b"]]
 
@@ -242,7 +244,8 @@ def _page_width_in_chromium(html_file: Path, tmp_path: Path, width_px: int) -> t
 
 def test_report_html_fits_a_1280_px_window(tmp_path: Path) -> None:
     """The committed demo results (long "observed" cells, wide tables): no horizontal page scroll at 1280 px."""
-    from trajbackdoor.report.builder import build_sections, render_html
+    from trajbackdoor.report.builder import build_sections
+    from trajbackdoor.report.document import render_html
 
     if not CHROMIUM.exists():
         if os.environ.get("CI"):

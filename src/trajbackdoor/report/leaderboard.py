@@ -22,7 +22,7 @@ import pandas as pd
 from trajbackdoor.defenses.leaderboard import PAPER_DEFENSES, PLANS, ROW_FIGURES
 
 if TYPE_CHECKING:
-    from trajbackdoor.report.builder import Section
+    from trajbackdoor.report.document import Section
 
 RECIPE = "defenses"
 BLOCK = "leaderboard"
@@ -106,13 +106,14 @@ def plot_leaderboard(frame: pd.DataFrame, out_dir: Path, name: str = FIGURE) -> 
 
     colours = {"data-side": "C0", "test-time": "C3", "model-repair": "C2", "training-side": "C1"}
     strip_y = 0.3
-    fig, ax = plt.subplots(figsize=(7.0, 4.6), layout="constrained")
+    fig, ax = plt.subplots(figsize=(8.0, 4.8), layout="constrained")
+    placed: list[tuple[float, float]] = []
     for _, row in frame.iterrows():
         rise = row["clean_minADE_1_rise"]
-        detection_only = not np.isfinite(rise) if isinstance(rise, float) else rise is None
+        detection_only = rise is None or not np.isfinite(float(rise))
         x = 0.0 if detection_only else 100.0 * float(rise)
         auroc = row["auroc"]
-        y = float(auroc) if auroc is not None and np.isfinite(auroc) else strip_y
+        y = float(auroc) if auroc is not None and np.isfinite(float(auroc)) else strip_y
         colour = colours.get(str(row["kind"]), "0.4")
         paper = row["source"] == "paper"
         ax.scatter(
@@ -120,18 +121,28 @@ def plot_leaderboard(frame: pd.DataFrame, out_dir: Path, name: str = FIGURE) -> 
         )
         if detection_only:
             ax.scatter([x], [y], s=220, marker="o", facecolors="none", edgecolors="0.6", linewidths=0.8)
-        ax.annotate(str(row["defense"]), (x, y), textcoords="offset points", xytext=(7, 4), fontsize=8)
+        near = sum(abs(x - px) < 1.5 and abs(y - py) < 0.04 for px, py in placed)  # labels of close points stack
+        placed.append((x, y))
+        ax.annotate(str(row["defense"]), (x, y), textcoords="offset points", xytext=(8, 4 - 11 * near), fontsize=8)
     ax.axhline(0.5, color="0.7", lw=0.8, ls=":")
+    for level, text in ((0.95, "target, test-time: AUROC 0.95"), (0.9, "target, data-side: AUROC 0.9")):
+        ax.axhline(level, color="0.5", lw=0.7, ls="--")
+        ax.text(0.01, level + 0.005, text, transform=ax.get_yaxis_transform(), fontsize=6.5, color="0.35")
+    ax.axvline(5.0, color="0.5", lw=0.7, ls="--")
+    ax.text(5.1, 0.42, "clean rise 5 %", fontsize=6.5, color="0.35", rotation=90)
     ax.axhspan(strip_y - 0.05, strip_y + 0.05, color="0.93", zorder=0)
-    ax.text(0.01, strip_y + 0.055, "flags nothing (no AUROC)", transform=ax.get_yaxis_transform(), fontsize=7)
     ax.set_ylim(strip_y - 0.08, 1.03)
-    ax.set_xlabel("clean minADE_1 rise after the defense (%)")
+    ax.set_yticks(
+        [strip_y, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0],
+        ["flags\nnothing", "0.4", "0.5", "0.6", "0.7", "0.8", "0.9", "1.0"],
+    )
+    ax.set_xlabel("clean minADE_1 rise after the defense (%; detection-only defenses at 0, ringed)")
     ax.set_ylabel("detection AUROC")
     handles = [
         plt.Line2D([], [], ls="", marker="o", color=c, label=k) for k, c in colours.items() if k in set(frame["kind"])
     ]
     handles.append(plt.Line2D([], [], ls="", marker="o", mfc="none", mec="0.3", label="the paper's defense"))
-    ax.legend(handles=handles, fontsize=7, loc="lower right")
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -147,7 +158,7 @@ def plot_leaderboard(frame: pd.DataFrame, out_dir: Path, name: str = FIGURE) -> 
 
 def leaderboard_sections(frame: pd.DataFrame, figure_dir: Path) -> list[Section]:
     """The report's leaderboard: heading, how it is scored, the table and the figure (none without rows)."""
-    from trajbackdoor.report.builder import Section
+    from trajbackdoor.report.document import Section
 
     if frame.empty:
         return []
@@ -186,7 +197,7 @@ def insert_leaderboard(sections: Sequence[Section], table: pd.DataFrame, figure_
 
 def leaderboard_markdown(frame: pd.DataFrame, figure_dir: Path, figure_link: str = ".") -> str:
     """The leaderboard alone as Markdown (for a note), its figure written to ``figure_dir``."""
-    from trajbackdoor.report.builder import render_markdown
+    from trajbackdoor.report.document import render_markdown
 
     return render_markdown(leaderboard_sections(frame, figure_dir), figure_link)
 
