@@ -306,6 +306,13 @@ def test_tiny_grid_with_the_model_axis_gives_one_row_per_model(tmp_path: Path) -
     runs = table.drop_duplicates("run_key")
     assert sorted(runs["model"]) == ["autobot-ego", "wayformer"]
     assert (runs["status"] == "done").all()
+    from trajbackdoor.report.builder import build_report
+
+    text = (build_report(tmp_path, tmp_path / "report") / "report.md").read_text()
+    assert "| model | experiment | paper's finding |" in text  # the claims, judged per model
+    assert "this run: autobot-ego" in text and "this run: wayformer" in text  # the paper's numbers, per model
+    composite = text.split("### composite")[-1]
+    assert "| autobot-ego |" in composite and "| wayformer |" in composite  # a results row per model
 
 
 def test_fine_pruning_and_embeddings_reach_the_wayformer(sumo: Dataset) -> None:

@@ -41,6 +41,16 @@ PROTOCOL_RECIPES = {"trigger-types": 1, "composite": 1, "multimodal": 5, "maskin
 AXES = ("model", "trigger", "response", "ratio", "k_modes", "noise", "factor")
 
 
+def tables_per_model(table: pd.DataFrame) -> list[tuple[str | None, pd.DataFrame]]:
+    """The results table per model where a grid ran the model axis (``--model``), else ``[(None, table)]``.
+
+    Claims and the paper's numbers are judged per model: a mean over two architectures answers neither.
+    """
+    if "model" not in table.columns or table["model"].dropna().nunique() < 2:
+        return [(None, table)]
+    return [(str(model), table[table["model"] == model]) for model in sorted(table["model"].dropna().unique())]
+
+
 def experiment_table(table: pd.DataFrame, recipe: str) -> pd.DataFrame:
     """One row per run of ``recipe`` with the numbers its figure shows."""
     rows = done_rows(table, recipe)
@@ -167,25 +177,31 @@ def build_sections(
             "missing at this scale (the tiny scale runs reduced grids).",
         ),
     ]
+    per_model = tables_per_model(table)
     claim_rows = []
-    for claim, result in judge_claims(table):
-        observed = "; ".join(f"{name} = {format_number(value)}" for name, value in result.observed.items())
-        claim_rows.append(
-            {
-                "experiment": claim.experiment,
-                "paper's finding": claim.finding,
-                "verdict": result.verdict,
-                "criterion": result.criterion,
-                "observed": observed,
-            }
-        )
+    for model, part in per_model:
+        for claim, result in judge_claims(part):
+            observed = "; ".join(f"{name} = {format_number(value)}" for name, value in result.observed.items())
+            claim_rows.append(
+                {
+                    **({"model": model} if model is not None else {}),
+                    "experiment": claim.experiment,
+                    "paper's finding": claim.finding,
+                    "verdict": result.verdict,
+                    "criterion": result.criterion,
+                    "observed": observed,
+                }
+            )
     sections.append(Section("table", pd.DataFrame(claim_rows)))
     sections.append(Section("heading", "The paper's numbers beside this run's", 2))
     number_rows = [
         {
             "quantity": n.quantity,
             "paper (nuScenes)": n.paper,
-            "this run": format_number(n.select(table)),
+            **{
+                "this run" if model is None else f"this run: {model}": format_number(n.select(part))
+                for model, part in per_model
+            },
             "unit": n.unit,
         }
         for n in PAPER_NUMBERS
