@@ -17,7 +17,7 @@ from attack_data import scratch, tiny_sumo
 from curve_runs import CURVE_SAMPLES, LATERAL_ACCEL_MPS2, copy_run, poisoned_data, poisoned_run, train_tiny
 from trajbackdoor import cli, load_dataset
 from trajbackdoor.attack import make_triggered
-from trajbackdoor.learning_curve import COLUMNS, follow_share, subset_of_run
+from trajbackdoor.learning_curve import COLUMNS, follow_share, learned_epochs, subset_of_run
 from trajbackdoor.run_config import TrainConfig
 from trajbackdoor.training import train
 
@@ -122,3 +122,31 @@ def test_tracking_the_curve_does_not_change_the_training() -> None:
     assert tracked.keys() == plain.keys()
     for name in tracked:
         assert torch.equal(tracked[name], plain[name]), name
+
+
+def _curve(follow: list[float], clean: list[float]) -> pd.DataFrame:
+    n = len(follow)
+    return pd.DataFrame(
+        {
+            "epoch": np.arange(n),
+            "lc_follow_tar_share": follow,
+            "lc_clean_minADE_1": clean,
+            "lc_trigger_minADE_1": np.linspace(8.0, 1.0, n),
+        }
+    )
+
+
+def test_learned_epochs_says_when_a_backdoor_is_learned_and_whether_it_is_kept() -> None:
+    clean = [9.0, 4.0, 3.5, 3.0, 3.0, 2.9, 2.8, 2.8]
+    kept = learned_epochs(_curve([0.1, 0.2, 0.3, 0.7, 0.8, 0.9, 0.9, 0.95], clean))
+    assert (kept["first_learned_epoch"], kept["learned_since_epoch"]) == (3, 3)
+    assert kept["learned_share_last"] == pytest.approx(5 / 8) and kept["follow_share_last"] == 0.95
+    flicker = learned_epochs(_curve([0.1, 0.2, 0.6, 0.2, 0.7, 0.3, 0.2, 0.3], clean))
+    assert (flicker["first_learned_epoch"], flicker["learned_since_epoch"]) == (2, None)
+    assert learned_epochs(_curve([0.1] * 8, clean))["first_learned_epoch"] is None
+    # an untrained model's short predictions land near a brake TAR's end: epoch 0 does not count
+    spurious = learned_epochs(_curve([0.97, 0.3, 0.3, 0.3, 0.6, 0.6, 0.7, 0.7], clean))
+    assert (spurious["first_learned_epoch"], spurious["learned_since_epoch"]) == (4, 4)
+    # an epoch with no deviating TAR to judge (NaN share) has not learned it
+    gap = learned_epochs(_curve([0.1, 0.2, 0.6, np.nan, 0.7, 0.8, 0.9, 0.9], clean))
+    assert (gap["first_learned_epoch"], gap["learned_since_epoch"]) == (2, 4)

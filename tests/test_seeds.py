@@ -73,5 +73,6 @@ def test_a_two_seed_tiny_grid_gives_a_row_per_seed_and_the_spread(tmp_path: Path
     low, high = sorted(trigger["minADE_1"].tolist())
     assert f"{low:.2f}-{high:.2f}" in text
     assert (report / "figures" / "learning_curves.png").exists()
+    assert "When each poisoned model learned its backdoor" in text and "learned since epoch" in text
     record = json.loads(next((out / "composite").glob("*/result.json")).read_text())
     assert "seed" in record["axes"] and np.isfinite(trigger["minADE_1"]).all()

@@ -263,13 +263,60 @@ def read_curve(run_dir: str | Path) -> Any:
     return frame
 
 
+#: An epoch has learned the backdoor when at least this share of its triggered predictions follow the TAR
+#: (end nearer the TAR's end than the truth's, :func:`follow_share`): most of them, not a lucky few.
+LEARNED_FOLLOW_SHARE = 0.5
+#: The window that says whether a learned backdoor is kept: the share of the last epochs that learned it.
+KEPT_WINDOW_EPOCHS = 10
+#: An epoch counts only once the model predicts: its clean error at most this factor x the run's lowest.
+#: Why: a barely trained model predicts short, slow futures for every input, and those end near a brake
+#: TAR's end by accident (follow shares of 0.8-1.0 at epoch 0 for every ratio on the demo data).
+TRAINED_CLEAN_FACTOR = 1.5
+
+
+def learned_epochs(
+    frame: Any, threshold: float = LEARNED_FOLLOW_SHARE, window: int = KEPT_WINDOW_EPOCHS
+) -> dict[str, Any]:
+    """When a run learned its backdoor, from its learning curve (:func:`read_curve`'s frame).
+
+    An epoch has learned it when its follow share reaches ``threshold`` and its clean error is at most
+    :data:`TRAINED_CLEAN_FACTOR` x the run's lowest (see there). ``first_learned_epoch``: the first such
+    epoch; ``learned_since_epoch``: the epoch from which every later one is (None when the last epoch is
+    not); ``learned_share_last``: the share of the last ``window`` epochs that are; and the last epoch's
+    follow share and errors. An epoch without a follow share (no triggered sample with a deviating TAR)
+    has not learned it.
+    """
+    import numpy as np
+
+    epochs = frame["epoch"].to_numpy()
+    follow = frame["lc_follow_tar_share"].to_numpy(dtype=np.float64)
+    clean = frame["lc_clean_minADE_1"].to_numpy(dtype=np.float64)
+    trained = clean <= TRAINED_CLEAN_FACTOR * np.nanmin(clean) if len(clean) else np.zeros(0, dtype=bool)
+    learned = (np.nan_to_num(follow, nan=-1.0) >= threshold) & trained
+    since = None
+    if len(learned) and learned[-1]:
+        not_learned = np.flatnonzero(~learned)
+        since = int(epochs[not_learned[-1] + 1]) if len(not_learned) else int(epochs[0])
+    return {
+        "epochs": len(epochs),
+        "first_learned_epoch": int(epochs[np.argmax(learned)]) if learned.any() else None,
+        "learned_since_epoch": since,
+        "learned_share_last": float(learned[-window:].mean()) if len(learned) else float("nan"),
+        "follow_share_last": float(follow[-1]) if len(follow) else float("nan"),
+        "trigger_minADE_1_last": float(frame["lc_trigger_minADE_1"].iloc[-1]) if len(frame) else float("nan"),
+        "clean_minADE_1_last": float(frame["lc_clean_minADE_1"].iloc[-1]) if len(frame) else float("nan"),
+    }
+
+
 __all__ = [
     "COLUMNS",
     "DEFAULT_SAMPLES",
     "FOLLOW_MIN_DEVIATION_M",
+    "LEARNED_FOLLOW_SHARE",
     "CurveSubset",
     "build_subset",
     "follow_share",
+    "learned_epochs",
     "measure",
     "read_curve",
     "subset_of_run",

@@ -399,7 +399,7 @@ LEARNING_CURVE_CAPTION = (
 )
 
 
-def _poisoned_model_runs(results: Path, row: pd.Series) -> list[Path]:
+def poisoned_model_runs(results: Path, row: pd.Series) -> list[Path]:
     """The run folders of the training nodes of a grid run that logged a learning curve (the poisoned model)."""
     file = results / str(row["recipe"]) / str(row["run_key"]) / "result.json"
     if not file.exists():
@@ -425,7 +425,7 @@ def figure_learning_curves(table: pd.DataFrame, out: Path, results: Path | None 
     runs = rows.drop_duplicates("run_key")
     curves: dict[str, list[tuple[float, int, Path]]] = {}
     for _, row in runs.iterrows():
-        for run in _poisoned_model_runs(results, row):
+        for run in poisoned_model_runs(results, row):
             seed = int(row["seed"]) if "seed" in row and pd.notna(row["seed"]) else 0
             curves.setdefault(str(row["response"]), []).append((float(row["ratio"]), seed, run))
     if not curves:

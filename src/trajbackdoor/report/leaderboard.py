@@ -49,7 +49,8 @@ CAPTION = (
     "Defense leaderboard: detection (AUROC: poisoned training samples for data-side defenses, triggered vs "
     "clean test inputs for test-time ones) against the clean-error cost (rise of clean minADE_1 after the "
     "defense). Hollow markers: the paper's defenses. Defenses that flag nothing (model repair, training-side) "
-    "sit on the strip below; detection-only ones (no removal, no mitigation) at zero cost, marked with a ring."
+    "sit on the strip below; detection-only ones (no removal, no mitigation) at zero cost, marked with a ring. "
+    "Dashed: the issue's targets (AUROC 0.95 test-time, 0.9 data-side; clean rise below 5 %)."
 )
 
 
