@@ -75,9 +75,10 @@ def leaderboard_frame(table: pd.DataFrame) -> pd.DataFrame:
 def normalise(frame: pd.DataFrame) -> pd.DataFrame:
     """Plan order, ``kind`` and ``source`` (paper / new) columns, every figure column present."""
     frame = frame.copy()
-    if "label" in frame.columns and "defense" in frame.columns:  # a bench table: label is the row's name
-        frame = frame.drop(columns=["defense"]).rename(columns={"label": "defense"})
     plan_defense = {plan.label: plan.defense for plan in PLANS}
+    if "label" in frame.columns and "defense" in frame.columns:  # a bench table: label is the row's name
+        plan_defense.update(zip(frame["label"].astype(str), frame["defense"].astype(str), strict=True))
+        frame = frame.drop(columns=["defense"]).rename(columns={"label": "defense"})
     kinds = _kinds()
     names = frame["defense"].astype(str)
     frame["kind"] = [kinds.get(plan_defense.get(n, n), "") for n in names]
