@@ -39,7 +39,7 @@ from trajbackdoor.data.dataset import (
     write_json,
     write_overlay,
 )
-from trajbackdoor.defenses.base import DEFENSES, DefenseReport, load_defenses, poisoned_rows
+from trajbackdoor.defenses.base import DefenseReport, load_defenses, poisoned_rows
 from trajbackdoor.errors import ConfigError
 
 FILTERED_DATASET = "filtered-dataset"
@@ -159,7 +159,7 @@ def backdoor_effect(run_dir: str | Path, dataset: Dataset, options: EffectOption
 
 def check_retrainable(name: str, run_dir: Path | None) -> None:
     """``--retrain`` is for a data-side defense with a trained run (its config is what is retrained)."""
-    registry = DEFENSES or load_defenses()
+    registry = load_defenses()
     if name in registry and registry[name].kind != "data-side":
         raise ConfigError(f"--retrain: defense {name!r} is {registry[name].kind}, not data-side (nothing to remove)")
     if run_dir is None:
