@@ -18,20 +18,16 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import numpy as np
-import pydantic
 
 from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseOptions, DefenseReport, register_defense
+from trajbackdoor.defenses.retrain import EffectOptions
 from trajbackdoor.errors import ConfigError
 
 
-class MaskingOptions(DefenseOptions):
+class MaskingOptions(DefenseOptions, EffectOptions):
+    """The noise to train with, and the effect's evaluation inputs (:class:`EffectOptions`, shared with the others)."""
+
     noise: Literal["drop-past", "mask-half-past", "mask-agents"] = "mask-agents"
-    calibration_samples: int = pydantic.Field(default=500, ge=10)
-    test_samples: int = pydantic.Field(default=500, ge=1)
-    batch_size: int = pydantic.Field(default=256, ge=1)
-    seed: int = 0
-    trigger: str | None = None
-    response: str | None = None
 
 
 @register_defense("masking")
@@ -47,7 +43,7 @@ class MaskingNoise(Defense):
         self.trained: Path | None = None
 
     def run(self, inputs: DefenseInputs) -> DefenseReport:
-        from trajbackdoor.defenses.retrain import EffectOptions, backdoor_effect, retrain_run, training_calls
+        from trajbackdoor.defenses.retrain import backdoor_effect, retrain_run, training_calls
 
         options = self.options
         assert isinstance(options, MaskingOptions)
