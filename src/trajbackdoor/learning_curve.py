@@ -346,7 +346,8 @@ def _setting_name(run: Path) -> str:
         return "?"
 
 
-def _epoch_of(run: Path, weights: str) -> int | None:
+def weights_epoch(run: Path, weights: str) -> int | None:
+    """The epoch of a run's ``best`` or ``last`` weights (from ``<weights>.json``); None when unrecorded."""
     path = run / f"{weights}.json"
     try:
         return int(json.loads(path.read_text())["epoch"])
@@ -398,7 +399,7 @@ def plot_learning_curves(runs: list[str | Path], out: str | Path) -> Path:
         if "lc_asr_2m_moved" in frame.columns:
             ax_share.plot(epoch, frame["lc_asr_2m_moved"], "--", color=colour)
         for weights, marker in (("best", "*"), ("last", "s")):
-            at = _epoch_of(run, weights)
+            at = weights_epoch(run, weights)
             rows = frame[frame["epoch"] == at]
             if at is None or rows.empty:
                 continue

@@ -7,23 +7,23 @@ or "learned now and then" is stated per run, with the best-by-val and last epoch
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
 import pandas as pd
 
-from trajbackdoor.learning_curve import KEPT_WINDOW_EPOCHS, LEARNED_FOLLOW_SHARE, learned_epochs, read_curve
+from trajbackdoor.learning_curve import (
+    KEPT_WINDOW_EPOCHS,
+    LEARNED_FOLLOW_SHARE,
+    learned_epochs,
+    read_curve,
+    weights_epoch,
+)
 from trajbackdoor.report.document import Section
 from trajbackdoor.report.figures import done_rows, poisoned_model_runs
 
 #: The recipes whose poisoned models' curves are tabled (those the learning-curve figure draws, and factors).
 CURVE_RECIPES = ("composite", "factors")
-
-
-def _epoch_of(run: Path, weights: str) -> int | None:
-    record = run / f"{weights}.json"
-    return int(json.loads(record.read_text())["epoch"]) if record.exists() else None
 
 
 def learning_curve_frame(table: pd.DataFrame, results: Path) -> pd.DataFrame:
@@ -52,7 +52,7 @@ def learning_curve_frame(table: pd.DataFrame, results: Path) -> pd.DataFrame:
                         "follow share, last epoch": summary["follow_share_last"],
                         "trigger ADE_1 vs TAR, last epoch": summary["trigger_minADE_1_last"],
                         "clean ADE_1, last epoch": summary["clean_minADE_1_last"],
-                        "best / last epoch": f"{_epoch_of(run, 'best')} / {_epoch_of(run, 'last')}",
+                        "best / last epoch": f"{weights_epoch(run, 'best')} / {weights_epoch(run, 'last')}",
                     }
                 )
     frame = pd.DataFrame(rows)

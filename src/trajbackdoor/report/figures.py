@@ -420,7 +420,7 @@ def figure_learning_curves(table: pd.DataFrame, out: Path, results: Path | None 
     rows = done_rows(table, "composite")
     if rows.empty:
         return []
-    from trajbackdoor.learning_curve import read_curve
+    from trajbackdoor.learning_curve import read_curve, weights_epoch
 
     runs = rows.drop_duplicates("run_key")
     curves: dict[str, list[tuple[float, int, Path]]] = {}
@@ -442,12 +442,9 @@ def figure_learning_curves(table: pd.DataFrame, out: Path, results: Path | None 
             ax.plot(epoch, frame["lc_trigger_minADE_1"], "--", color=colour, label=label and f"{label} trigger vs TAR")
             ax.plot(epoch, frame["lc_clean_minADE_1"], "-", color=colour, alpha=0.6, label=label and f"{label} clean")
             for name, marker in (("best", "*"), ("last", "s")):
-                record = run / f"{name}.json"
-                if record.exists():
-                    at = int(json.loads(record.read_text())["epoch"])
-                    hit = frame[frame["epoch"] == at]
-                    if len(hit):
-                        ax.plot(at, hit["lc_trigger_minADE_1"].iloc[0], marker, color=colour, markersize=9)
+                hit = frame[frame["epoch"] == weights_epoch(run, name)]
+                if len(hit):
+                    ax.plot(hit["epoch"].iloc[0], hit["lc_trigger_minADE_1"].iloc[0], marker, color=colour, ms=9)
         ax.set_title(f"composite trigger, {response} TAR")
         ax.set_xlabel("epoch")
         ax.set_ylabel("minADE_1 (m)")
