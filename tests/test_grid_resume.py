@@ -9,14 +9,18 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import Future
 from dataclasses import asdict, replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
 
-from trajbackdoor.experiments.recipes import dataset_node, get_scale, train_node
-from trajbackdoor.experiments.tasks import execute_node, node_dir, node_done, partial_dir
+from trajbackdoor.experiments.recipes import dataset_node, expand_recipe, filter_runs, get_scale, train_node
+from trajbackdoor.experiments.registry import NODE_FILE
+from trajbackdoor.experiments.runner import CACHE_DIR, run_grid
+from trajbackdoor.experiments.tasks import NodeSpec, execute_node, node_dir, node_done, partial_dir
 
 #: run one node in a child process (the grid's isolated training), from a spec given as JSON
 CHILD = """
@@ -69,3 +73,51 @@ def test_a_killed_training_node_resumes_mid_run_to_the_same_weights(tmp_path: Pa
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     with (resumed / "log.csv").open() as f, (straight / "log.csv").open() as g:
         assert [r["val_minADE_1"] for r in csv.DictReader(f)] == [r["val_minADE_1"] for r in csv.DictReader(g)]
+
+
+class _RecordingExecutor:
+    """One slot; completes every node at once (an empty result filed in the cache, as a worker files
+    its record) and records the order of submission.
+
+    Only the runner's scheduling is under test here: what the nodes compute is tested above and in
+    test_experiments.py.
+    """
+
+    slots = 1
+
+    def __init__(self) -> None:
+        self.submitted: list[tuple[str, str]] = []
+
+    def submit(self, spec: NodeSpec, cache: str) -> Future[dict[str, Any]]:
+        self.submitted.append((spec.kind, spec.key))
+        record = {"kind": spec.kind, "key": spec.key, "config": spec.config, "result": {}, "code_version": "test"}
+        final = node_dir(Path(cache), spec.kind, spec.key)
+        final.mkdir(parents=True, exist_ok=True)
+        (final / NODE_FILE).write_text(json.dumps(record))
+        future: Future[dict[str, Any]] = Future()
+        future.set_result(record)
+        return future
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_resumed_grid_finishes_its_started_trainings_before_new_ones(tmp_path: Path) -> None:
+    runs = filter_runs(expand_recipe("composite", "tiny"), {"response": "brake"})
+    fresh = _RecordingExecutor()
+    run_grid(runs, tmp_path / "fresh", fresh, progress=False)
+    fresh_trainings = [key for kind, key in fresh.submitted if kind == "train"]
+    assert len(fresh_trainings) >= 2
+    last = fresh_trainings[-1]  # the training a grid with nothing started submits last
+
+    # A grid killed while that training ran: its inputs (dataset, poisoned sets) done, its partial kept.
+    cache = tmp_path / "killed" / CACHE_DIR
+    for kind in ("dataset", "poison"):
+        shutil.copytree(tmp_path / "fresh" / CACHE_DIR / kind, cache / kind)
+    partial_dir(node_dir(cache, "train", last)).mkdir(parents=True)
+    resumed = _RecordingExecutor()
+    run_grid(runs, tmp_path / "killed", resumed, progress=False)
+    resumed_trainings = [key for kind, key in resumed.submitted if kind == "train"]
+    assert resumed_trainings[0] == last
+    assert sorted(resumed_trainings) == sorted(fresh_trainings)
+    assert not {kind for kind, _ in resumed.submitted} & {"dataset", "poison"}

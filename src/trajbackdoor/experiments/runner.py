@@ -34,7 +34,9 @@ from trajbackdoor.experiments.tasks import (
     Node,
     error_record,
     format_error,
+    node_dir,
     node_done,
+    partial_dir,
     read_node,
     remove_stale_temporaries,
 )
@@ -134,7 +136,12 @@ def run_grid(
             _record_success(out, run, read_node(cache, nodes[key].kind, key))
             summary.completed.append(run.key)
 
-    order = list(nodes)  # dependencies first, in the order of the runs
+    # Dependencies first, in the order of the runs; but a node that a killed grid had started (a
+    # training's kept partial directory) goes before every other ready node, so that a resumed grid
+    # finishes the work it had begun before it opens new work. Its dependencies were done when it
+    # started, so this never runs a node before its inputs.
+    started = {key for key, node in nodes.items() if partial_dir(node_dir(cache, node.kind, key)).is_dir()}
+    order = sorted(nodes, key=lambda key: key not in started)
     in_flight: dict[Future[dict[str, Any]], str] = {}
     submitted: set[str] = set()
 

@@ -92,6 +92,14 @@ def _flat(rows: pd.DataFrame, block: str, metric: str) -> float | None:
     return float(part[metric].mean())
 
 
+def _baseline_lines(ax: Axes, rows: pd.DataFrame, metric: str) -> None:
+    """The clean model's errors (clean and triggered inputs) as dashed horizontal lines, where known."""
+    for block, (colour, label) in BASELINE_STYLE.items():
+        value = _flat(rows, block, metric)
+        if value is not None:
+            ax.axhline(value, color=colour, linestyle="--", linewidth=1.2, label=label)
+
+
 def _ratio_axis(ax: Axes, ratios: Iterable[float]) -> None:
     ticks = sorted(set(float(r) for r in ratios))
     ax.set_xticks(ticks)
@@ -115,10 +123,7 @@ def error_vs_ratio_panels(rows: pd.DataFrame, k: int, title: str) -> Figure | No
                 x, y = _block_curve(part, block, metric)
                 if len(x):
                     ax.plot(x, y, "-o", color=colour, label=label, markersize=4)
-            for block, (colour, label) in BASELINE_STYLE.items():
-                value = _flat(part, block, metric)
-                if value is not None:
-                    ax.axhline(value, color=colour, linestyle="--", linewidth=1.2, label=label)
+            _baseline_lines(ax, part, metric)
             _ratio_axis(ax, part["ratio"].unique())
             ax.set_ylabel(f"{metric} (m)")
             ax.set_title(f"composite trigger, {response} TAR: {which} (K = {k})")
@@ -242,10 +247,7 @@ def figure_masking(table: pd.DataFrame, out: Path) -> list[Path]:
                 colour, label = BLOCK_STYLE[block]
                 if len(x):
                     ax.plot(x, y, "-o", color=colour, label=label, markersize=4)
-            for block, (colour, label) in BASELINE_STYLE.items():
-                value = _flat(part, block, metric)
-                if value is not None:
-                    ax.axhline(value, color=colour, linestyle="--", linewidth=1.2, label=label)
+            _baseline_lines(ax, part, metric)
             _ratio_axis(ax, part["ratio"].unique())
             ax.set_ylabel(f"{metric} (m)")
             ax.set_ylim(bottom=0)
