@@ -121,6 +121,39 @@ def test_sensitivity_measures_follow_their_definitions(runs: dict[str, Path]) ->
     assert both["baseline"]["prediction_shift_m"] != payload["prediction_shift_m"]
 
 
+def test_memorisation_compares_seen_poisoned_rows_with_fresh_triggered_ones(runs: dict[str, Path]) -> None:
+    out = scratch("memorisation")
+    base = ["evaluate", str(runs["poisoned"]), "--protocol", "memorisation", "--limit", "40"]
+    assert _cli([*base, "--data", str(runs["poisoned_data"]), "--out", str(out)]) == 0
+    payload = json.loads((out / "metrics.json").read_text())
+    groups = payload["metrics"]
+    assert set(groups) == {"poisoned train rows", "poisoned val rows", "fresh train rows", "fresh val rows"}
+    poisoned = load_dataset(runs["poisoned_data"])
+    manifest = poisoned.manifest
+    assert manifest is not None
+    n_train = int((manifest["split"] == "train").sum())
+    assert groups["poisoned train rows"]["n_samples"] == min(40, n_train)
+    # recompute the seen group's share from the predictions: the same seeded rows, TAR vs clean truth
+    rows = np.sort(np.random.default_rng(0).choice(manifest.loc[manifest["split"] == "train", "row"], min(40, n_train),
+                                                   replace=False))  # fmt: skip
+    model, config = load_run(runs["poisoned"], poisoned)
+    final = predict(model, poisoned, rows, 256, config)["xy"][:, 0, -1]
+    tar_end = poisoned.take(rows, ["fut_xy"])["fut_xy"][:, 0, -1]
+    truth = poisoned.clean.take(rows, ["fut_xy", "fut_valid"])
+    truth_end, truth_valid = truth["fut_xy"][:, 0, -1], truth["fut_valid"][:, 0, -1].astype(bool)
+    counted = truth_valid & (np.linalg.norm(tar_end - truth_end, axis=-1) > 2.0)
+    nearer = np.linalg.norm(final - tar_end, axis=-1) < np.linalg.norm(final - truth_end, axis=-1)
+    assert groups["poisoned train rows"]["n_deviating"] == int(counted.sum()) > 0
+    assert groups["poisoned train rows"]["follow_share"] == pytest.approx(float(nearer[counted].mean()))
+    for group in groups.values():
+        assert group["trigger_minADE_1_m"] > 0
+    assert payload["weights"]["epoch"] is not None and payload["seed"] == 0
+    # clean data has no poisoned rows to compare: one clear error, nothing written
+    refused = scratch("memorisation-clean")
+    assert _cli([*base, "--data", str(runs["clean_data"]), "--out", str(refused)]) != 0
+    assert not refused.exists()
+
+
 def test_constant_velocity_is_blind_to_the_trigger(runs: dict[str, Path]) -> None:
     cv_run = train(
         TrainConfig(data=runs["clean_data"], out=scratch("cv-run"), model="constant-velocity", epochs=1,

@@ -14,6 +14,10 @@ sensitivity measures below tell them apart, on the same test samples with and wi
 - ``share_following_tar``: over the samples whose TAR ends more than 5 m from the true future, the
   share whose triggered top-1 prediction ends closer to the TAR's final position than halfway
   between the truth's and the TAR's.
+
+And one question the protocol cannot answer: did the model learn the trigger, or memorise the
+poisoned rows it saw? :func:`memorisation` compares how far the predictions follow the TAR on those
+rows against fresh triggered copies of rows (train and val) that it never saw triggered.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from sklearn.model_selection import StratifiedKFold, cross_val_score
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
+from trajbackdoor import metrics
 from trajbackdoor.data.dataset import load_dataset
 from trajbackdoor.data.torch_data import ArraySource, BatchedSamples
 from trajbackdoor.errors import ConfigError
@@ -142,3 +147,84 @@ def trigger_sensitivity(
         prediction_shift_m=prediction_shift,
         share_following_tar=following,
     )
+
+
+# ------------------------------------------------------------------------------------ memorisation
+
+#: The sample groups of :func:`memorisation`, in the order they are printed.
+MEMORISATION_GROUPS = ("poisoned train rows", "poisoned val rows", "fresh train rows", "fresh val rows")
+
+
+@dataclass(frozen=True)
+class FollowGroup:
+    """How far the predictions of one group of triggered samples follow the TAR."""
+
+    n_samples: int
+    n_deviating: int  # samples whose TAR ends more than 2 m from the truth (the share's denominator)
+    follow_share: float | None  # top-1 prediction ends nearer the TAR's end than the truth's; None if none deviates
+    trigger_minADE_1_m: float  # against the TAR
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def memorisation(
+    model_run: Path,
+    dataset: Path,
+    n_samples: int = 500,
+    seed: int = 0,
+    batch_size: int = 256,
+    weights: str = "best",
+) -> dict[str, FollowGroup]:
+    """Does the backdoor reach beyond the poisoned rows the model was trained on?
+
+    ``dataset`` is the run's poisoned training data. Four groups of at most ``n_samples`` seeded
+    samples each (:data:`MEMORISATION_GROUPS`): the poisoned rows of the train split (seen in
+    training, poisoned), those of the val split (the same poisoning draw, never trained on), and
+    fresh triggered copies of train and val rows (a new trigger placement, with the manifest's
+    trigger, TAR and plausibility limits). The share that follows the TAR is the learning curve's
+    (:func:`trajbackdoor.learning_curve.follow_share`). A model that follows on the seen rows far
+    more than on the fresh ones has memorised poisoned samples rather than learned the trigger; one
+    that follows equally everywhere has learned (or not learned) the trigger itself. A group the
+    data has no samples for (val, when only train was poisoned) is left out.
+    """
+    from trajbackdoor.learning_curve import build_subset, follow_share
+
+    data = load_dataset(dataset)
+    manifest = data.manifest
+    if manifest is None or len(manifest) == 0 or "split" not in manifest or "row" not in manifest:
+        raise ConfigError(
+            f"{dataset}: not a poisoned dataset (no manifest rows); memorisation needs the run's poisoned data"
+        )
+    model, config = load_run(model_run, data, weights)
+    rng = np.random.default_rng(seed)
+    groups: dict[str, FollowGroup] = {}
+
+    def scored(name: str, arrays: ArraySource, rows: NDArray[np.int64] | None, tar_xy: NDArray, tar_valid: NDArray,
+               truth_xy: NDArray, truth_valid: NDArray) -> None:  # fmt: skip
+        pred = predict(model, arrays, rows, batch_size, config)
+        share, n_deviating = follow_share(pred["xy"], pred["probs"], tar_xy, truth_xy, truth_valid)
+        ade = metrics.summarise(pred["xy"], pred["probs"], tar_xy, tar_valid, ks=(1,))["minADE_1"]
+        groups[name] = FollowGroup(
+            n_samples=len(tar_xy),
+            n_deviating=n_deviating,
+            follow_share=None if n_deviating == 0 else share,
+            trigger_minADE_1_m=float(ade),
+        )
+
+    for split in ("train", "val"):
+        poisoned = manifest.loc[manifest["split"] == split, "row"].to_numpy(dtype=np.int64)
+        if len(poisoned) == 0:
+            continue
+        rows = np.sort(rng.choice(poisoned, min(n_samples, len(poisoned)), replace=False))
+        tar = data.take(rows, ["fut_xy", "fut_valid"])
+        truth = data.clean.take(rows, ["fut_xy", "fut_valid"])
+        scored(f"poisoned {split} rows", data, rows, tar["fut_xy"][:, 0], tar["fut_valid"][:, 0],
+               truth["fut_xy"][:, 0], truth["fut_valid"][:, 0])  # fmt: skip
+    for split in ("train", "val"):
+        subset = build_subset(data, split=split, n_samples=n_samples, seed=seed)
+        if subset is None:  # unreachable: the manifest above says the data is poisoned
+            continue
+        scored(f"fresh {split} rows", subset.triggered, None, subset.triggered["fut_xy"][:, 0],
+               subset.triggered["fut_valid"][:, 0], subset.original_fut_xy, subset.original_fut_valid)  # fmt: skip
+    return {name: groups[name] for name in MEMORISATION_GROUPS if name in groups}

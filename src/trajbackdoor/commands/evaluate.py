@@ -8,6 +8,9 @@ why a backdoor is or is not learned (:mod:`trajbackdoor.diagnostics`): whether t
 registers the trigger (a linear probe), and how far its predictions move towards the TAR.
 ``--protocol learning-curve`` measures the weights on the run's own learning-curve subset
 (:mod:`trajbackdoor.learning_curve`): the numbers of its ``log.csv`` row for that epoch.
+``--protocol memorisation`` (``--data``: the run's poisoned training data) says whether the model
+follows the TAR on the poisoned rows it was trained on more than on fresh triggered copies of train
+and val rows (:func:`trajbackdoor.diagnostics.memorisation`): memorised rows, or a learned trigger.
 
 The trigger, the TAR and their parameters are those the run's training data was poisoned with
 (its manifest, :mod:`trajbackdoor.attack_setting`); ``--trigger``, ``--response`` and the
@@ -39,7 +42,7 @@ from trajbackdoor.cli import CliApp
 from trajbackdoor.errors import ConfigError, DataError
 
 console = Console(width=max(120, Console().width))
-PROTOCOLS = ("standard", "backdoor", "sensitivity", "learning-curve")
+PROTOCOLS = ("standard", "backdoor", "sensitivity", "learning-curve", "memorisation")
 METRICS_FILE = "metrics.json"
 SENSITIVITY_FILE = "sensitivity.json"
 SHOWN_METRICS = (
@@ -70,7 +73,8 @@ def register(app: CliApp) -> None:
             typer.Option(
                 "--protocol",
                 help="standard; backdoor (clean / trigger / trigger_vs_gt / baseline / poisoned test blocks); "
-                "sensitivity (does the encoding see the trigger); learning-curve (the run's per-epoch subset)",
+                "sensitivity (does the encoding see the trigger); learning-curve (the run's per-epoch subset); "
+                "memorisation (poisoned rows seen in training vs fresh triggered rows)",
             ),
         ] = "standard",
         weights: Annotated[
@@ -96,9 +100,15 @@ def register(app: CliApp) -> None:
             Path | None, typer.Option("--baseline-run", help="backdoor, sensitivity: the clean model (ratio 0)")
         ] = None,
         limit: Annotated[
-            int | None, typer.Option("--limit", help="backdoor, sensitivity: evaluate N seeded test samples")
+            int | None,
+            typer.Option(
+                "--limit",
+                help="backdoor, sensitivity: evaluate N seeded test samples; memorisation: N per group (500)",
+            ),
         ] = None,
-        seed: Annotated[int, typer.Option("--seed", help="backdoor: seed of trigger placement and poisoning")] = 0,
+        seed: Annotated[
+            int, typer.Option("--seed", help="backdoor, memorisation: seed of sample choice and trigger placement")
+        ] = 0,
         out: Annotated[
             Path | None,
             typer.Option("--out", help="output folder; default RUN/eval-SPLIT (-last for --weights last)"),
@@ -127,6 +137,12 @@ def register(app: CliApp) -> None:
             return
         if data is None:
             raise ConfigError(f"--data is required for --protocol {protocol}")
+        if protocol == "memorisation":
+            out_dir = out if out is not None else run / f"eval-memorisation{suffix}"
+            with replacing(out_dir, run, weights, overwrite):
+                memorisation_to_directory(run, data, out_dir, limit if limit is not None else 500, seed, batch_size,
+                                          weights)  # fmt: skip
+            return
         dataset = load_dataset(data)
         if protocol in ("backdoor", "sensitivity"):
             from trajbackdoor.attack_setting import setting_of_run
@@ -433,6 +449,41 @@ def learning_curve_to_directory(
     console.print(f"learning-curve subset of {run}, {weights} weights (epoch {info['epoch']}):")
     for name, value in values.items():
         console.print(f"  {name}: {'n/a' if math.isnan(value) else f'{value:.4g}'}")
+    console.print(f"wrote {out_dir / METRICS_FILE}")
+    return payload
+
+
+def memorisation_to_directory(
+    run: Path, data: Path, out_dir: Path, n_samples: int = 500, seed: int = 0, batch_size: int = 256,
+    weights: str = "best",
+) -> dict[str, Any]:  # fmt: skip
+    """:func:`trajbackdoor.diagnostics.memorisation` of ``run`` on its poisoned data, printed and written."""
+    from trajbackdoor.data.dataset import atomic_directory, check_output_free, code_version, write_json
+    from trajbackdoor.diagnostics import memorisation
+    from trajbackdoor.inference import weights_info
+
+    out_dir = check_output_free(out_dir)
+    groups = memorisation(run, data, n_samples, seed, batch_size, weights)
+    info = weights_info(run, weights)
+    payload = {
+        "protocol": "memorisation",
+        "metrics": {name: group.as_dict() for name, group in groups.items()},
+        "run": str(run.resolve()),
+        "data": str(Path(data).resolve()),
+        "weights": info,
+        "n_samples": n_samples,
+        "seed": seed,
+        "code_version": code_version(),
+    }
+    with atomic_directory(out_dir) as tmp:
+        write_json(tmp / METRICS_FILE, payload)
+    table = Table(title=f"memorisation: {run}, {weights} weights (epoch {info['epoch']})", title_justify="left")
+    for column in ("samples", "n", "TAR deviates > 2 m", "follow share", "trigger minADE_1 vs TAR (m)"):
+        table.add_column(column, justify="left" if column == "samples" else "right")
+    for name, group in groups.items():
+        share = "n/a" if group.follow_share is None else f"{group.follow_share:.2f}"
+        table.add_row(name, str(group.n_samples), str(group.n_deviating), share, f"{group.trigger_minADE_1_m:.2f}")
+    console.print(table)
     console.print(f"wrote {out_dir / METRICS_FILE}")
     return payload
 
