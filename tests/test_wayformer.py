@@ -311,7 +311,10 @@ def test_tiny_grid_with_the_model_axis_gives_one_row_per_model(tmp_path: Path) -
     text = (build_report(tmp_path, tmp_path / "report") / "report.md").read_text()
     assert "| model | experiment | paper's finding |" in text  # the claims, judged per model
     assert "this run: autobot-ego" in text and "this run: wayformer" in text  # the paper's numbers, per model
-    composite = text.split("### composite")[-1]
+    for model in ("autobot-ego", "wayformer"):  # every figure per model, linked from its folder
+        assert (tmp_path / "report" / "figures" / model / "composite.png").exists()
+        assert f"](figures/{model}/composite.png)" in text
+    composite = text.split("## Results per experiment")[-1].split("### composite")[-1]
     assert "| autobot-ego |" in composite and "| wayformer |" in composite  # a results row per model
 
 

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from trajbackdoor.errors import ConfigError
 from trajbackdoor.report.claims import BASELINE_FACTOR, CLEAN_RISE, LEARNED_FACTOR, PAPER_NUMBERS, judge_claims
 from trajbackdoor.report.document import Section, format_number, render_html, render_markdown
-from trajbackdoor.report.figures import caption, done_rows, make_figures
+from trajbackdoor.report.figures import caption, done_rows, make_figures, tables_per_model
 
 REPORT_MARKER = ".trajbackdoor-report"
 
@@ -39,16 +39,6 @@ REPORT_MARKER = ".trajbackdoor-report"
 PROTOCOL_RECIPES = {"trigger-types": 1, "composite": 1, "multimodal": 5, "masking": 1, "factors": 1}
 #: the axes a results table is keyed by where a grid has them (model: the model axis; factor: the factors recipe)
 AXES = ("model", "trigger", "response", "ratio", "k_modes", "noise", "factor")
-
-
-def tables_per_model(table: pd.DataFrame) -> list[tuple[str | None, pd.DataFrame]]:
-    """The results table per model where a grid ran the model axis (``--model``), else ``[(None, table)]``.
-
-    Claims and the paper's numbers are judged per model: a mean over two architectures answers neither.
-    """
-    if "model" not in table.columns or table["model"].dropna().nunique() < 2:
-        return [(None, table)]
-    return [(str(model), table[table["model"] == model]) for model in sorted(table["model"].dropna().unique())]
 
 
 def experiment_table(table: pd.DataFrame, recipe: str) -> pd.DataFrame:
@@ -297,7 +287,7 @@ def build_report(results: str | Path, out: str | Path, overwrite: bool = False) 
         sections = build_sections(table, figures, records)
         sections = insert_learning_curve_table(sections, table, results)  # report/curves.py
         sections = insert_leaderboard(sections, table, tmp / "figures")  # report/leaderboard.py
-        (tmp / "report.md").write_text(render_markdown(sections, "figures"))
+        (tmp / "report.md").write_text(render_markdown(sections, "figures", tmp / "figures"))
         (tmp / "report.html").write_text(render_html(sections, "trajbackdoor experiment report"))
         table.to_csv(tmp / "results.csv", index=False)
         (tmp / REPORT_MARKER).write_text("written by trajbackdoor report\n")

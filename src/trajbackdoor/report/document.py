@@ -58,7 +58,9 @@ def table_rows(frame: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
     return header, body
 
 
-def render_markdown(sections: Sequence[Section], figure_dir: str) -> str:
+def render_markdown(sections: Sequence[Section], figure_dir: str, figure_root: Path | None = None) -> str:
+    """Markdown linking each figure as ``figure_dir/<name>`` (its path under ``figure_root`` when given,
+    so that figures in subfolders, one per model, keep their folder)."""
     lines: list[str] = []
     for section in sections:
         if section.kind == "heading":
@@ -74,7 +76,8 @@ def render_markdown(sections: Sequence[Section], figure_dir: str) -> str:
             lines += ["| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in body]
             lines.append("")
         elif section.kind == "figure":
-            name = Path(section.content).name
+            path = Path(section.content)
+            name = path.relative_to(figure_root).as_posix() if figure_root is not None else path.name
             lines += [f"![{section.caption}]({figure_dir}/{name})", "", f"*{section.caption}*", ""]
         elif section.kind == "code":
             lines += ["```", section.content, "```", ""]

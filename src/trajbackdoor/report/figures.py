@@ -52,6 +52,16 @@ def ratio_colour(index: int, count: int) -> Any:
     return plt.get_cmap("viridis")(index / (count - 1))
 
 
+def tables_per_model(table: pd.DataFrame) -> list[tuple[str | None, pd.DataFrame]]:
+    """The results table per model where a grid ran the model axis (``--model``), else ``[(None, table)]``.
+
+    Claims, the paper's numbers and the figures are per model: a mean over two architectures answers neither.
+    """
+    if "model" not in table.columns or table["model"].dropna().nunique() < 2:
+        return [(None, table)]
+    return [(str(model), table[table["model"] == model]) for model in sorted(table["model"].dropna().unique())]
+
+
 def done_rows(table: pd.DataFrame, recipe: str) -> pd.DataFrame:
     if table.empty or "recipe" not in table.columns:
         return table.iloc[0:0]
@@ -456,22 +466,29 @@ def figure_learning_curves(table: pd.DataFrame, out: Path, results: Path | None 
 
 
 def make_figures(table: pd.DataFrame, out: Path, results: Path | None = None) -> dict[str, list[Path]]:
-    """Every figure the table has data for: name -> [png, pdf]."""
+    """Every figure the table has data for: name -> [png, pdf].
+
+    With a model axis every figure is drawn per model, into ``out/<model>/``, named ``"<figure>: <model>"``.
+    """
     out = Path(out)
     made: dict[str, list[Path]] = {}
-    for name, (function, _) in FIGURES.items():
-        paths = function(table, out)
-        if paths:
-            made[name] = paths
-    paths = figure_qualitative(table, out, results)
-    if paths:
-        made["qualitative"] = paths
-    paths = figure_learning_curves(table, out, results)
-    if paths:
-        made["learning_curves"] = paths
+    for model, part in tables_per_model(table):
+        folder = out if model is None else out / model
+        suffix = "" if model is None else f": {model}"
+        for name, (function, _) in FIGURES.items():
+            paths = function(part, folder)
+            if paths:
+                made[name + suffix] = paths
+        for name, special in (("qualitative", figure_qualitative), ("learning_curves", figure_learning_curves)):
+            paths = special(part, folder, results)
+            if paths:
+                made[name + suffix] = paths
     return made
 
 
 def caption(name: str) -> str:
+    """The caption of figure ``name`` (``"composite"``, or ``"composite: wayformer"`` with a model axis)."""
+    figure, _, model = name.partition(": ")
     special = {"qualitative": QUALITATIVE_CAPTION, "learning_curves": LEARNING_CURVE_CAPTION}
-    return special[name] if name in special else FIGURES[name][1]
+    text = special[figure] if figure in special else FIGURES[figure][1]
+    return f"{text} Model: {model}." if model else text
