@@ -87,6 +87,29 @@ def register(app: CliApp) -> None:
         if summary.failed:
             raise typer.Exit(1)
 
+    @group.command("pack")
+    def pack(
+        results: Path = typer.Argument(..., help="Results folder of `experiment run`."),
+        out: Path = typer.Option(..., "--out", help="New folder for the packed copy."),
+        partials: bool = typer.Option(
+            False, "--partials", help="Also the trainings in progress, whole, so that they resume where they were."
+        ),
+    ) -> None:
+        """Copy what a grid cannot rebuild (run records, trained models, evaluations) without its datasets.
+
+        The copy is a results folder: `experiment run --out OUT` resumes the grid in it on another machine
+        (rebuilding the datasets first) and `report OUT` writes its report.
+        """
+        from trajbackdoor.experiments.pack import pack_results
+
+        summary = pack_results(results, out, partials=partials)
+        nodes = ", ".join(f"{count} {kind}" for kind, count in sorted(summary.nodes.items())) or "no nodes"
+        Console().print(
+            f"packed {summary.runs} finished runs, {nodes}, {summary.partials} trainings in progress into {out} "
+            f"({summary.bytes / 1e6:.1f} MB; {summary.skipped_rebuilt} datasets left to be rebuilt)",
+            highlight=False,
+        )
+
     @group.command("list")
     def list_recipes(scale: str = typer.Option("demo", "--scale", help="Scale whose run counts to show.")) -> None:
         """The experiments, with their number of runs and distinct trained models at SCALE."""
