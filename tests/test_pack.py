@@ -10,7 +10,7 @@ import pytest
 from trajbackdoor.errors import ConfigError
 from trajbackdoor.experiments.pack import pack_results
 from trajbackdoor.experiments.runner import CACHE_DIR, run_recipe
-from trajbackdoor.experiments.tasks import node_dir
+from trajbackdoor.experiments.tasks import node_dir, read_node
 from trajbackdoor.report.builder import build_report
 
 
@@ -20,11 +20,8 @@ def _size_bytes(folder: Path) -> int:
 
 def _clean_training(results: Path) -> Path:
     """The training node whose data is the clean dataset (the clean model every run is compared with)."""
-    import json
-
     for node in (results / CACHE_DIR / "train").iterdir():
-        record = json.loads((node / "node.json").read_text())
-        if record["deps"]["data"]["kind"] == "dataset":
+        if read_node(results / CACHE_DIR, "train", node.name)["deps"]["data"]["kind"] == "dataset":
             return node
     raise AssertionError("no clean training in the grid")
 
@@ -72,9 +69,7 @@ def test_a_packed_grid_resumes_without_retraining_and_reports_the_same(tmp_path:
 
 
 def _dataset_key(training: Path) -> str:
-    import json
-
-    return str(json.loads((training / "node.json").read_text())["deps"]["data"]["key"])
+    return str(read_node(training.parents[1], "train", training.name)["deps"]["data"]["key"])
 
 
 def test_pack_refuses_a_folder_that_is_not_a_grid_and_an_existing_target(tmp_path: Path) -> None:

@@ -19,11 +19,11 @@ rebuilds the datasets first), and ``report PACKED`` writes its report, learning 
 
 from __future__ import annotations
 
-import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from trajbackdoor.data.dataset import atomic_directory
 from trajbackdoor.errors import ConfigError
 from trajbackdoor.experiments.registry import NODE_FILE
 from trajbackdoor.experiments.runner import CACHE_DIR
@@ -31,7 +31,7 @@ from trajbackdoor.experiments.runner import CACHE_DIR
 #: node kinds rebuilt from their configs (seeded, byte-identical), never packed
 REBUILT_KINDS = frozenset({"dataset", "poison"})
 #: what a finished training leaves out: the Lightning checkpoint (weights, optimizer and schedule state)
-FINISHED_TRAINING_SKIPS = frozenset({"checkpoints"})
+FINISHED_TRAINING_SKIPS = frozenset({"run/checkpoints"})
 
 
 @dataclass
@@ -45,11 +45,12 @@ class PackSummary:
 
 
 def _copy_tree(source: Path, target: Path, skip: frozenset[str] = frozenset()) -> int:
-    """Copy ``source`` into ``target`` without the top-level entries named in ``skip``; returns the bytes."""
+    """Copy the files under ``source`` into ``target``, except those under a relative path in ``skip``;
+    returns the bytes copied."""
     copied = 0
     for path in sorted(source.rglob("*")):
         relative = path.relative_to(source)
-        if relative.parts[0] in skip or not path.is_file():
+        if not path.is_file() or any(relative.is_relative_to(skipped) for skipped in skip):
             continue
         destination = target / relative
         destination.parent.mkdir(parents=True, exist_ok=True)
@@ -69,42 +70,24 @@ def pack_results(results: str | Path, out: str | Path, partials: bool = False) -
         raise ConfigError(f"{results}: not a results folder of `experiment run` (no {CACHE_DIR}/)")
     if out.exists():
         raise ConfigError(f"{out}: exists; pack into a new folder")
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
     summary = PackSummary(out=out)
-    try:
-        for entry in sorted(results.iterdir()):
-            if entry.name == CACHE_DIR or entry.name.startswith("."):
-                continue
-            if entry.is_file():  # the results table
-                tmp.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(entry, tmp / entry.name)
-                summary.bytes += entry.stat().st_size
-            elif entry.is_dir():
-                summary.runs += sum(1 for run in entry.iterdir() if (run / "result.json").exists())
-                summary.bytes += _copy_tree(entry, tmp / entry.name)
-        for kind_dir in sorted(path for path in cache.iterdir() if path.is_dir()):
-            for node in sorted(kind_dir.iterdir()):
-                if node.name.startswith("."):
-                    if partials and node.name.endswith(".partial"):
-                        summary.bytes += _copy_tree(node, tmp / CACHE_DIR / kind_dir.name / node.name)
-                        summary.partials += 1
-                    continue
-                if not (node / NODE_FILE).exists():
-                    continue
-                if kind_dir.name in REBUILT_KINDS:
-                    summary.skipped_rebuilt += 1
-                    continue
-                target = tmp / CACHE_DIR / kind_dir.name / node.name
-                if kind_dir.name == "train":
-                    summary.bytes += _copy_tree(node / "run", target / "run", FINISHED_TRAINING_SKIPS)
-                    summary.bytes += _copy_tree(node, target, frozenset({"run"}))
-                else:
+    with atomic_directory(out) as tmp:
+        # the run records and the results table: everything outside the cache but temporaries
+        hidden = {entry.name for entry in results.iterdir() if entry.name.startswith(".")}
+        summary.bytes += _copy_tree(results, tmp, frozenset({CACHE_DIR, *hidden}))
+        summary.runs = sum(1 for _ in results.glob("*/*/result.json"))
+        for node in sorted(cache.glob("*/*")):
+            kind = node.parent.name
+            target = tmp / CACHE_DIR / kind / node.name
+            if node.name.startswith("."):  # a node in progress (or a killed worker's temporary)
+                if partials and node.name.endswith(".partial"):
                     summary.bytes += _copy_tree(node, target)
-                summary.nodes[kind_dir.name] = summary.nodes.get(kind_dir.name, 0) + 1
-        tmp.mkdir(parents=True, exist_ok=True)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+                    summary.partials += 1
+            elif not (node / NODE_FILE).exists():
+                continue
+            elif kind in REBUILT_KINDS:
+                summary.skipped_rebuilt += 1
+            else:
+                summary.bytes += _copy_tree(node, target, FINISHED_TRAINING_SKIPS if kind == "train" else frozenset())
+                summary.nodes[kind] = summary.nodes.get(kind, 0) + 1
     return summary
