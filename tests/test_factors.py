@@ -77,3 +77,7 @@ def test_a_trigger_factor_reaches_the_poisoned_data_and_the_protocol(tmp_path: P
     assert distances[(None, "test")] == 25.0  # the reference: the default trigger
     text = (build_report(out, tmp_path / "report") / "report.md").read_text()
     assert "### factors" in text and "trigger-closer" in text  # the report's table has a row per factor
+    verdicts = text[text.index("Per factor: is the 5 % backdoor learned") :]  # the verdict table follows it
+    assert "| reference | none (the composite grid's own point) |" in verdicts
+    assert "| trigger-closer | poisoning.trigger_params.distance_m = 12.0 |" in verdicts
+    assert "against the reference on the same seeds" in verdicts

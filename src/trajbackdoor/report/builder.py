@@ -268,6 +268,7 @@ def build_report(results: str | Path, out: str | Path, overwrite: bool = False) 
     """
     from trajbackdoor.experiments.runner import load_results_table, write_results_table
     from trajbackdoor.report.curves import insert_learning_curve_table
+    from trajbackdoor.report.factors import insert_factors_table
     from trajbackdoor.report.leaderboard import insert_leaderboard
 
     results, out = Path(results), Path(out)
@@ -286,6 +287,7 @@ def build_report(results: str | Path, out: str | Path, overwrite: bool = False) 
         figures = make_figures(table, tmp / "figures", results)
         sections = build_sections(table, figures, records)
         sections = insert_learning_curve_table(sections, table, results)  # report/curves.py
+        sections = insert_factors_table(sections, table, results)  # report/factors.py
         sections = insert_leaderboard(sections, table, tmp / "figures")  # report/leaderboard.py
         (tmp / "report.md").write_text(render_markdown(sections, "figures", tmp / "figures"))
         (tmp / "report.html").write_text(render_html(sections, "trajbackdoor experiment report"))
