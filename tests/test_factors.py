@@ -81,3 +81,4 @@ def test_a_trigger_factor_reaches_the_poisoned_data_and_the_protocol(tmp_path: P
     assert "| reference | none (the composite grid's own point) |" in verdicts
     assert "| trigger-closer | poisoning.trigger_params.distance_m = 12.0 |" in verdicts
     assert "against the reference on the same seeds" in verdicts
+    assert (tmp_path / "report" / "figures" / "factor_curves.png").stat().st_size > 0  # the curves, drawn

@@ -465,6 +465,52 @@ def figure_learning_curves(table: pd.DataFrame, out: Path, results: Path | None 
     return _save(fig, out, "learning_curves")
 
 
+FACTOR_CURVE_CAPTION = (
+    "Learning curves of the factors recipe (composite/brake at 5 %, one factor changed per run): per epoch on "
+    "each run's fixed triggered val subset, the share of triggered predictions that follow the TAR (left; "
+    "dotted line: 50 %, the 'learned' threshold) and the trigger minADE_1 vs the TAR (right). Grey: the "
+    "reference point's seeds; one colour per factor, one line style per seed."
+)
+
+
+def figure_factor_curves(table: pd.DataFrame, out: Path, results: Path | None = None) -> list[Path]:
+    """The factors recipe's learning curves beside the reference's (see :data:`FACTOR_CURVE_CAPTION`)."""
+    if results is None:
+        return []
+    rows = done_rows(table, "factors")
+    if rows.empty or "factor" not in rows.columns:
+        return []
+    from trajbackdoor.learning_curve import read_curve
+
+    curves: list[tuple[str, int, Path]] = []
+    for _, row in rows.drop_duplicates("run_key").iterrows():
+        seed = int(row["seed"]) if "seed" in row and pd.notna(row["seed"]) else 0
+        curves.extend((str(row["factor"]), seed, run) for run in poisoned_model_runs(results, row))
+    if not curves:
+        return []
+    factors = sorted({factor for factor, _, _ in curves if factor != "reference"})
+    seeds = sorted({seed for _, seed, _ in curves})
+    styles = ["-", "--", ":", "-."]
+    fig, (share_ax, error_ax) = plt.subplots(1, 2, figsize=(13, 4.5))
+    for factor, seed, run in sorted(curves):
+        frame = read_curve(run)
+        colour = "0.55" if factor == "reference" else plt.get_cmap("tab10")(factors.index(factor) % 10)
+        style = styles[seeds.index(seed) % len(styles)]
+        label = f"{factor}, seed {seed}"
+        share_ax.plot(frame["epoch"], frame["lc_follow_tar_share"], style, color=colour, label=label)
+        error_ax.plot(frame["epoch"], frame["lc_trigger_minADE_1"], style, color=colour, label=label)
+    share_ax.axhline(0.5, color="black", lw=0.8, ls=":")
+    share_ax.set_ylim(0, 1)
+    share_ax.set_ylabel("share of triggered predictions following the TAR")
+    error_ax.set_ylabel("trigger minADE_1 vs TAR (m)")
+    for ax in (share_ax, error_ax):
+        ax.set_xlabel("epoch")
+        ax.grid(alpha=0.3)
+    error_ax.legend(fontsize=7)
+    fig.suptitle("factors: composite/brake at 5 %, one change at a time")
+    return _save(fig, out, "factor_curves")
+
+
 def make_figures(table: pd.DataFrame, out: Path, results: Path | None = None) -> dict[str, list[Path]]:
     """Every figure the table has data for: name -> [png, pdf].
 
@@ -479,7 +525,11 @@ def make_figures(table: pd.DataFrame, out: Path, results: Path | None = None) ->
             paths = function(part, folder)
             if paths:
                 made[name + suffix] = paths
-        for name, special in (("qualitative", figure_qualitative), ("learning_curves", figure_learning_curves)):
+        for name, special in (
+            ("qualitative", figure_qualitative),
+            ("learning_curves", figure_learning_curves),
+            ("factor_curves", figure_factor_curves),
+        ):
             paths = special(part, folder, results)
             if paths:
                 made[name + suffix] = paths
@@ -489,6 +539,10 @@ def make_figures(table: pd.DataFrame, out: Path, results: Path | None = None) ->
 def caption(name: str) -> str:
     """The caption of figure ``name`` (``"composite"``, or ``"composite: wayformer"`` with a model axis)."""
     figure, _, model = name.partition(": ")
-    special = {"qualitative": QUALITATIVE_CAPTION, "learning_curves": LEARNING_CURVE_CAPTION}
+    special = {
+        "qualitative": QUALITATIVE_CAPTION,
+        "learning_curves": LEARNING_CURVE_CAPTION,
+        "factor_curves": FACTOR_CURVE_CAPTION,
+    }
     text = special[figure] if figure in special else FIGURES[figure][1]
     return f"{text} Model: {model}." if model else text
