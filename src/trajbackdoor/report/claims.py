@@ -97,7 +97,12 @@ def _learned(table: pd.DataFrame, recipe: str, k: int, **axes: Any) -> tuple[boo
     baseline = pick(table, recipe, "baseline_trigger", f"minADE_{k}", **axes)
     if trigger is None or clean is None or baseline is None:
         return None, trigger, clean
-    return trigger <= LEARNED_FACTOR * clean and trigger <= BASELINE_FACTOR * baseline, trigger, clean
+    return backdoor_learned(trigger, clean, baseline), trigger, clean
+
+
+def backdoor_learned(trigger: float, clean: float, baseline: float) -> bool:
+    """:func:`_learned`'s criterion on one model's errors (trigger vs the TAR, clean, clean model on the trigger)."""
+    return trigger <= LEARNED_FACTOR * clean and trigger <= BASELINE_FACTOR * baseline
 
 
 def _raised(table: pd.DataFrame, recipe: str, **axes: Any) -> tuple[bool | None, float | None, float | None]:

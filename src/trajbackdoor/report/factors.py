@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from trajbackdoor.learning_curve import learned_epochs, read_curve
-from trajbackdoor.report.claims import BASELINE_FACTOR, LEARNED_FACTOR
+from trajbackdoor.report.claims import BASELINE_FACTOR, LEARNED_FACTOR, backdoor_learned
 from trajbackdoor.report.document import Section
 from trajbackdoor.report.figures import done_rows, poisoned_model_runs
 
@@ -63,7 +63,7 @@ def factors_frame(table: pd.DataFrame, results: Path | None) -> pd.DataFrame:
         errors = run.set_index("block")["minADE_1"]
         trigger, clean = float(errors.get("trigger", np.nan)), float(errors.get("clean", np.nan))
         baseline = float(errors.get("baseline_trigger", np.nan))
-        learned = bool(trigger <= LEARNED_FACTOR * clean and trigger <= BASELINE_FACTOR * baseline)
+        learned = backdoor_learned(trigger, clean, baseline)
         curves = poisoned_model_runs(results, run.iloc[0]) if results is not None else []
         summary = learned_epochs(read_curve(curves[0])) if curves else {}
         per_factor.setdefault(str(factor), []).append(
