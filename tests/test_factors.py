@@ -82,3 +82,52 @@ def test_a_trigger_factor_reaches_the_poisoned_data_and_the_protocol(tmp_path: P
     assert "| trigger-closer | poisoning.trigger_params.distance_m = 12.0 |" in verdicts
     assert "against the reference on the same seeds" in verdicts
     assert (tmp_path / "report" / "figures" / "factor_curves.png").stat().st_size > 0  # the curves, drawn
+
+
+def test_a_factor_applied_to_a_whole_grid_changes_its_poisoned_runs_only() -> None:
+    plain = expand_recipe("composite", "long")
+    moving = expand_recipe("composite", "long", factor="moving-targets")
+    assert len(moving) == len(plain)
+    assert {run.axes["variant"] for run in moving} == {"moving-targets"}
+    assert all("variant" not in run.axes for run in plain)
+    assert not {run.key for run in moving} & {run.key for run in plain}  # filed beside the plain grid
+    for before, after in zip(plain, moving, strict=True):
+        assert before.axes == {k: v for k, v in after.axes.items() if k != "variant"}
+        if before.axes["ratio"] == 0:  # the clean model's point: nothing to poison, the same node
+            assert after.node.key == before.node.key
+            continue
+        changed, reference = _deps(after.node), _deps(before.node)
+        assert changed["poisoned_train"].config["limits"] == {"min_response_deviation_m": 5.0}
+        assert changed["poisoned_test"].key == reference["poisoned_test"].key  # the same test inputs
+        assert changed["baseline"].key == reference["baseline"].key  # and the same clean model
+    for factor, message in (
+        ("bigger", "unknown factor 'bigger'; use one of train-size, model-size"),
+        ("reference", "changes nothing"),
+    ):
+        with pytest.raises(ConfigError, match=message):
+            expand_recipe("composite", "long", factor=factor)
+    with pytest.raises(ConfigError, match="varies the factors itself"):
+        expand_recipe("factors", "long", factor="moving-targets")
+
+
+@pytest.mark.slow
+def test_a_grid_run_with_a_factor_is_reported_beside_the_plain_one(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    only = {"response": "brake", "ratio": "0.3"}
+    for factor in (None, "moving-targets"):
+        summary = run_recipe("composite", "tiny", out, executor="inprocess", progress=False, only=only, factor=factor)
+        assert summary.ok, summary.failed
+    table = load_results_table(out)
+    runs = table.drop_duplicates("run_key")
+    assert sorted(runs["variant"].fillna("-")) == ["-", "moving-targets"]
+    limits = [
+        json.loads(p.read_text())["config"].get("limits") for p in (out / "_cache" / "poison").glob("*/node.json")
+    ]
+    assert {"min_response_deviation_m": 5.0} in limits  # the factor reached the poisoning
+    text = (build_report(out, tmp_path / "report") / "report.md").read_text()
+    assert "| grid | experiment | paper's finding |" in text  # the claims, judged per grid
+    assert "this run: plain" in text and "this run: factor moving-targets" in text
+    assert (tmp_path / "report" / "figures" / "composite.png").exists()  # the plain grid's figures ...
+    assert (tmp_path / "report" / "figures" / "factor-moving-targets" / "composite.png").exists()  # ... and its own
+    composite = text.split("## Results per experiment")[-1].split("### composite")[-1].split("###")[0]
+    assert "| plain |" in composite and "| moving-targets |" in composite  # one results row per grid

@@ -55,6 +55,12 @@ def register(app: CliApp) -> None:
             help="Run every point per model, e.g. autobot-ego,wayformer (the model axis). Default: the scale's "
             "model (AutoBot-Ego) only.",
         ),
+        factor: str | None = typer.Option(
+            None,
+            "--factor",
+            help="Apply one change of the factors recipe to every run, e.g. moving-targets (the variant axis: the "
+            "grid beside the plain one in OUT). See `trajbackdoor experiment run factors`.",
+        ),
     ) -> None:
         """Run every run of RECIPE that has no result yet under OUT; a killed grid resumes where it stopped."""
         from trajbackdoor.experiments.recipes import parse_models, parse_only, parse_seeds
@@ -75,6 +81,7 @@ def register(app: CliApp) -> None:
             poison_splits=poison_splits,
             seeds=parse_seeds(seeds),
             models=parse_models(model),
+            factor=factor,
         )
         out_console = Console()
         out_console.print(

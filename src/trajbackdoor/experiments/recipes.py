@@ -526,6 +526,7 @@ def expand_recipe(
     poison_splits: str | None = None,
     seeds: Sequence[int] | None = None,
     models: Sequence[str] | None = None,
+    factor: str | None = None,
 ) -> list[Run]:
     """The runs of recipe ``name`` at ``scale`` (a name of :data:`SCALES` or a :class:`Scale`).
 
@@ -534,10 +535,15 @@ def expand_recipe(
     fixed, the poisoning and training seeds vary; with the scale's ``multi_seed_ratios`` only those
     ratios run every seed, the others the first one. ``models`` repeats every point per model (the
     ``model`` axis, set only when ``models`` is given, so the default grid keeps its run keys).
+    ``factor`` (a name of :data:`FACTORS`) changes every run of the grid as that factor changes the
+    ``factors`` recipe's 5 % point, and files them under the ``variant`` axis: the whole grid with the
+    one change that its 5 % point needed, beside the plain grid in the same results folder.
     """
     if name not in RECIPES:
         raise ConfigError(f"unknown experiment {name!r}; use one of {sorted(RECIPES)}")
     resolved = get_scale(scale) if isinstance(scale, str) else scale
+    if factor is not None:
+        resolved = _with_grid_factor(name, resolved, factor)
     if poison_splits is not None:
         from trajbackdoor.attack.poison import parse_splits
 
@@ -553,8 +559,22 @@ def expand_recipe(
                 multi = resolved.multi_seed_ratios
                 if index > 0 and multi is not None and not any(np.isclose(run.axes.get("ratio", -1), r) for r in multi):
                     continue
-                runs.append(run if models is None else replace(run, axes={**run.axes, "model": model}))
+                if models is not None:
+                    run = replace(run, axes={**run.axes, "model": model})
+                runs.append(run if factor is None else replace(run, axes={**run.axes, "variant": factor}))
     return runs
+
+
+def _with_grid_factor(recipe: str, scale: Scale, factor: str) -> Scale:
+    """``scale`` with factor ``factor`` applied to a whole grid (``experiment run --factor``)."""
+    if recipe == "factors":
+        raise ConfigError("--factor: the factors recipe varies the factors itself; use --only factor=NAME")
+    if factor == "reference":
+        raise ConfigError("--factor reference changes nothing: run the grid without --factor")
+    if factor not in FACTORS:
+        choices = ", ".join(name for name in FACTORS if name != "reference")
+        raise ConfigError(f"--factor: unknown factor {factor!r}; use one of {choices}")
+    return with_factor(scale, FACTORS[factor])
 
 
 def parse_seeds(text: str | None) -> list[int] | None:

@@ -247,9 +247,13 @@ def run_recipe(
     poison_splits: str | None = None,
     seeds: Sequence[int] | None = None,
     models: Sequence[str] | None = None,
+    factor: str | None = None,
 ) -> GridSummary:
-    """Expand recipe ``name`` at ``scale`` (per seed of ``seeds``; filtered by ``only``) and run it under ``out``."""
-    runs = filter_runs(expand_recipe(name, scale, poison_splits, seeds, models), only or {})
+    """Expand recipe ``name`` at ``scale`` (per seed of ``seeds``; filtered by ``only``) and run it under ``out``.
+
+    ``factor`` applies one of the ``factors`` recipe's changes to every run (see :func:`expand_recipe`).
+    """
+    runs = filter_runs(expand_recipe(name, scale, poison_splits, seeds, models, factor), only or {})
     if not runs:
         raise ConfigError(f"experiment {name!r}: no run matches --only {dict(only or {})}")
     options: dict[str, Any] = {"threads": threads, "address": address, "jobs": jobs, "gpus": gpus_per_train}

@@ -37,8 +37,11 @@ REPORT_MARKER = ".trajbackdoor-report"
 
 
 PROTOCOL_RECIPES = {"trigger-types": 1, "composite": 1, "multimodal": 5, "masking": 1, "factors": 1}
-#: the axes a results table is keyed by where a grid has them (model: the model axis; factor: the factors recipe)
-AXES = ("model", "trigger", "response", "ratio", "k_modes", "noise", "factor")
+#: the label of a grid's plain runs beside those it ran with ``--factor``
+PLAIN = "plain"
+#: the axes a results table is keyed by where a grid has them (model: the model axis; variant: a factor applied
+#: to a whole grid, ``--factor``; factor: the factors recipe)
+AXES = ("model", "variant", "trigger", "response", "ratio", "k_modes", "noise", "factor")
 
 
 def experiment_table(table: pd.DataFrame, recipe: str) -> pd.DataFrame:
@@ -46,6 +49,8 @@ def experiment_table(table: pd.DataFrame, recipe: str) -> pd.DataFrame:
     rows = done_rows(table, recipe)
     if rows.empty:
         return rows
+    if "variant" in rows.columns and rows["variant"].notna().any():
+        rows = rows.assign(variant=rows["variant"].fillna(PLAIN))  # a key of its own, not a NaN in the index
     axes = [a for a in AXES if a in rows.columns and rows[a].notna().any()]
     keyed = rows.set_index([*axes, "block"])
     out = rows[axes].drop_duplicates().sort_values(axes).reset_index(drop=True)
@@ -168,13 +173,15 @@ def build_sections(
         ),
     ]
     per_model = tables_per_model(table)
+    labels = [label for label, _ in per_model]
+    part_column = "grid" if any(label and "factor " in label for label in labels) else "model"
     claim_rows = []
     for model, part in per_model:
         for claim, result in judge_claims(part):
             observed = "; ".join(f"{name} = {format_number(value)}" for name, value in result.observed.items())
             claim_rows.append(
                 {
-                    **({"model": model} if model is not None else {}),
+                    **({part_column: model or PLAIN} if labels != [None] else {}),
                     "experiment": claim.experiment,
                     "paper's finding": claim.finding,
                     "verdict": result.verdict,
@@ -189,7 +196,7 @@ def build_sections(
             "quantity": n.quantity,
             "paper (nuScenes)": n.paper,
             **{
-                "this run" if model is None else f"this run: {model}": format_number(n.select(part))
+                "this run" if labels == [None] else f"this run: {model or PLAIN}": format_number(n.select(part))
                 for model, part in per_model
             },
             "unit": n.unit,

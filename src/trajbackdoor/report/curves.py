@@ -38,7 +38,7 @@ def learning_curve_frame(table: pd.DataFrame, results: Path) -> pd.DataFrame:
                 summary = learned_epochs(read_curve(run))
                 axes = {
                     axis: row[axis]
-                    for axis in ("model", "response", "ratio", "factor", "seed")
+                    for axis in ("model", "variant", "response", "ratio", "factor", "seed")
                     if axis in row and pd.notna(row[axis])
                 }
                 rows.append(
@@ -58,7 +58,7 @@ def learning_curve_frame(table: pd.DataFrame, results: Path) -> pd.DataFrame:
     frame = pd.DataFrame(rows)
     if frame.empty:
         return frame
-    order = [c for c in ("experiment", "model", "response", "factor", "ratio", "seed") if c in frame.columns]
+    order = [c for c in ("experiment", "model", "variant", "response", "factor", "ratio", "seed") if c in frame.columns]
     frame = frame.sort_values(order).reset_index(drop=True)
     for column in ("first learned epoch", "learned since epoch"):  # "-": never / not at the end
         frame[column] = [("-" if pd.isna(v) else str(int(v))) for v in frame[column]]

@@ -53,13 +53,40 @@ def ratio_colour(index: int, count: int) -> Any:
 
 
 def tables_per_model(table: pd.DataFrame) -> list[tuple[str | None, pd.DataFrame]]:
-    """The results table per model where a grid ran the model axis (``--model``), else ``[(None, table)]``.
+    """The results table per model and variant: ``[(None, table)]`` for a plain grid.
 
-    Claims, the paper's numbers and the figures are per model: a mean over two architectures answers neither.
+    Per model where a grid ran the model axis (``--model``, two models or more), and per variant where
+    a grid ran with a factor applied to every run (``--factor``: the ``variant`` axis; the plain runs
+    form their own part, labelled None when no model axis splits them). Claims, the paper's numbers
+    and the figures are per part: a mean over two architectures, or over the plain and the changed
+    grid, answers neither. The label is ``"wayformer"``, ``"factor moving-targets"`` or both.
     """
-    if "model" not in table.columns or table["model"].dropna().nunique() < 2:
-        return [(None, table)]
-    return [(str(model), table[table["model"] == model]) for model in sorted(table["model"].dropna().unique())]
+    models: list[str | None] = [None]
+    if "model" in table.columns and table["model"].dropna().nunique() >= 2:
+        models = [str(m) for m in sorted(table["model"].dropna().unique())]
+    variants: list[str | None] = [None]
+    if "variant" in table.columns:
+        variants += sorted(str(v) for v in table["variant"].dropna().unique())
+    parts: list[tuple[str | None, pd.DataFrame]] = []
+    for model in models:
+        of_model = table if model is None else table[table["model"] == model]
+        for variant in variants:
+            if "variant" not in of_model.columns:
+                part = of_model
+            elif variant is None:
+                part = of_model[of_model["variant"].isna()]
+            else:
+                part = of_model[of_model["variant"] == variant]
+            if part.empty and (variant is not None or len(variants) > 1):
+                continue  # a variant this model did not run, or a grid that only ran a variant
+            label = ", ".join(text for text in (model, None if variant is None else f"factor {variant}") if text)
+            parts.append((label or None, part))
+    return parts or [(None, table)]
+
+
+def part_folder(label: str) -> str:
+    """The figures' sub-folder of a part of :func:`tables_per_model` (``"wayformer_factor-moving-targets"``)."""
+    return label.replace(", ", "_").replace(" ", "-")
 
 
 def done_rows(table: pd.DataFrame, recipe: str) -> pd.DataFrame:
@@ -514,13 +541,14 @@ def figure_factor_curves(table: pd.DataFrame, out: Path, results: Path | None = 
 def make_figures(table: pd.DataFrame, out: Path, results: Path | None = None) -> dict[str, list[Path]]:
     """Every figure the table has data for: name -> [png, pdf].
 
-    With a model axis every figure is drawn per model, into ``out/<model>/``, named ``"<figure>: <model>"``.
+    With a model axis or a variant (:func:`tables_per_model`) every figure is drawn per part, into
+    ``out/<part>/``, named ``"<figure>: <part>"``.
     """
     out = Path(out)
     made: dict[str, list[Path]] = {}
-    for model, part in tables_per_model(table):
-        folder = out if model is None else out / model
-        suffix = "" if model is None else f": {model}"
+    for label, part in tables_per_model(table):
+        folder = out if label is None else out / part_folder(label)
+        suffix = "" if label is None else f": {label}"
         for name, (function, _) in FIGURES.items():
             paths = function(part, folder)
             if paths:
@@ -537,12 +565,15 @@ def make_figures(table: pd.DataFrame, out: Path, results: Path | None = None) ->
 
 
 def caption(name: str) -> str:
-    """The caption of figure ``name`` (``"composite"``, or ``"composite: wayformer"`` with a model axis)."""
-    figure, _, model = name.partition(": ")
+    """The caption of figure ``name``: ``"composite"``, ``"composite: wayformer"`` (a model axis) or
+    ``"composite: factor moving-targets"`` (a grid run with ``--factor``)."""
+    figure, _, label = name.partition(": ")
     special = {
         "qualitative": QUALITATIVE_CAPTION,
         "learning_curves": LEARNING_CURVE_CAPTION,
         "factor_curves": FACTOR_CURVE_CAPTION,
     }
     text = special[figure] if figure in special else FIGURES[figure][1]
-    return f"{text} Model: {model}." if model else text
+    if not label:
+        return text
+    return f"{text} {'Grid' if 'factor ' in label else 'Model'}: {label}."
