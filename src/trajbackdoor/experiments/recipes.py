@@ -559,9 +559,8 @@ def expand_recipe(
                 multi = resolved.multi_seed_ratios
                 if index > 0 and multi is not None and not any(np.isclose(run.axes.get("ratio", -1), r) for r in multi):
                     continue
-                if models is not None:
-                    run = replace(run, axes={**run.axes, "model": model})
-                runs.append(run if factor is None else replace(run, axes={**run.axes, "variant": factor}))
+                extra = {**({"model": model} if models is not None else {}), **({"variant": factor} if factor else {})}
+                runs.append(replace(run, axes={**run.axes, **extra}) if extra else run)
     return runs
 
 

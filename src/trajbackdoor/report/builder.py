@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from trajbackdoor.errors import ConfigError
 from trajbackdoor.report.claims import BASELINE_FACTOR, CLEAN_RISE, LEARNED_FACTOR, PAPER_NUMBERS, judge_claims
 from trajbackdoor.report.document import Section, format_number, render_html, render_markdown
-from trajbackdoor.report.figures import caption, done_rows, make_figures, tables_per_model
+from trajbackdoor.report.figures import caption, done_rows, is_variant_part, make_figures, table_parts
 
 REPORT_MARKER = ".trajbackdoor-report"
 
@@ -172,9 +172,9 @@ def build_sections(
             "missing at this scale (the tiny scale runs reduced grids).",
         ),
     ]
-    per_model = tables_per_model(table)
+    per_model = table_parts(table)
     labels = [label for label, _ in per_model]
-    part_column = "grid" if any(label and "factor " in label for label in labels) else "model"
+    part_column = "grid" if any(is_variant_part(label) for label in labels) else "model"
     claim_rows = []
     for model, part in per_model:
         for claim, result in judge_claims(part):

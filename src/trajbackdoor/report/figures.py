@@ -52,7 +52,11 @@ def ratio_colour(index: int, count: int) -> Any:
     return plt.get_cmap("viridis")(index / (count - 1))
 
 
-def tables_per_model(table: pd.DataFrame) -> list[tuple[str | None, pd.DataFrame]]:
+#: how a part of :func:`table_parts` names a grid run with ``--factor`` (the ``variant`` axis)
+VARIANT_PREFIX = "factor "
+
+
+def table_parts(table: pd.DataFrame) -> list[tuple[str | None, pd.DataFrame]]:
     """The results table per model and variant: ``[(None, table)]`` for a plain grid.
 
     Per model where a grid ran the model axis (``--model``, two models or more), and per variant where
@@ -61,31 +65,31 @@ def tables_per_model(table: pd.DataFrame) -> list[tuple[str | None, pd.DataFrame
     and the figures are per part: a mean over two architectures, or over the plain and the changed
     grid, answers neither. The label is ``"wayformer"``, ``"factor moving-targets"`` or both.
     """
-    models: list[str | None] = [None]
-    if "model" in table.columns and table["model"].dropna().nunique() >= 2:
-        models = [str(m) for m in sorted(table["model"].dropna().unique())]
-    variants: list[str | None] = [None]
-    if "variant" in table.columns:
-        variants += sorted(str(v) for v in table["variant"].dropna().unique())
+    models = sorted(str(m) for m in table["model"].dropna().unique()) if "model" in table.columns else []
+    variants = sorted(str(v) for v in table["variant"].dropna().unique()) if "variant" in table.columns else []
     parts: list[tuple[str | None, pd.DataFrame]] = []
-    for model in models:
-        of_model = table if model is None else table[table["model"] == model]
-        for variant in variants:
-            if "variant" not in of_model.columns:
-                part = of_model
-            elif variant is None:
-                part = of_model[of_model["variant"].isna()]
-            else:
-                part = of_model[of_model["variant"] == variant]
-            if part.empty and (variant is not None or len(variants) > 1):
+    for model in models if len(models) >= 2 else [None]:
+        for variant in [None, *variants]:
+            keep = pd.Series(True, index=table.index)
+            if model is not None:
+                keep &= table["model"] == model
+            if variants:
+                keep &= table["variant"].isna() if variant is None else table["variant"] == variant
+            part = table[keep]
+            if part.empty and variants:
                 continue  # a variant this model did not run, or a grid that only ran a variant
-            label = ", ".join(text for text in (model, None if variant is None else f"factor {variant}") if text)
+            label = ", ".join(text for text in (model, variant and f"{VARIANT_PREFIX}{variant}") if text)
             parts.append((label or None, part))
     return parts or [(None, table)]
 
 
+def is_variant_part(label: str | None) -> bool:
+    """Does part ``label`` of :func:`table_parts` hold a grid run with ``--factor``?"""
+    return label is not None and VARIANT_PREFIX in label
+
+
 def part_folder(label: str) -> str:
-    """The figures' sub-folder of a part of :func:`tables_per_model` (``"wayformer_factor-moving-targets"``)."""
+    """The figures' sub-folder of a part of :func:`table_parts` (``"wayformer_factor-moving-targets"``)."""
     return label.replace(", ", "_").replace(" ", "-")
 
 
@@ -541,12 +545,12 @@ def figure_factor_curves(table: pd.DataFrame, out: Path, results: Path | None = 
 def make_figures(table: pd.DataFrame, out: Path, results: Path | None = None) -> dict[str, list[Path]]:
     """Every figure the table has data for: name -> [png, pdf].
 
-    With a model axis or a variant (:func:`tables_per_model`) every figure is drawn per part, into
+    With a model axis or a variant (:func:`table_parts`) every figure is drawn per part, into
     ``out/<part>/``, named ``"<figure>: <part>"``.
     """
     out = Path(out)
     made: dict[str, list[Path]] = {}
-    for label, part in tables_per_model(table):
+    for label, part in table_parts(table):
         folder = out if label is None else out / part_folder(label)
         suffix = "" if label is None else f": {label}"
         for name, (function, _) in FIGURES.items():
@@ -576,4 +580,4 @@ def caption(name: str) -> str:
     text = special[figure] if figure in special else FIGURES[figure][1]
     if not label:
         return text
-    return f"{text} {'Grid' if 'factor ' in label else 'Model'}: {label}."
+    return f"{text} {'Grid' if is_variant_part(label) else 'Model'}: {label}."
