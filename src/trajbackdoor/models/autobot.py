@@ -36,6 +36,9 @@ Two execution paths share one set of parameters (identical ``state_dict`` keys),
   attends by broadcast products instead of thousands of one-row GEMMs, and the map scores are one
   GEMM per sample.
   ``torch.compile`` is an option; on this CPU it compiled for minutes and ran slower, so it is off.
+  Measured again with torch 2.13 on a variant without graph breaks (every agent row, dropout by
+  ``torch.rand``), forward and loss compiled together, one thread, batch 64, K = 1: 507 training
+  samples/s against 746 eager (bf16), 436 against 673 (fp32), after 75-100 s of compiling.
 
 Invalid inputs (``*_valid`` False) are zeroed and masked, so padding never changes the output.
 """
