@@ -16,9 +16,9 @@ from typer.testing import CliRunner
 from tiny_grid import ray_results
 from trajbackdoor.cli import build_app
 from trajbackdoor.errors import ConfigError
-from trajbackdoor.report.builder import build_report
+from trajbackdoor.report.builder import build_report, build_sections
 from trajbackdoor.report.claims import CLAIMS, PAPER_NUMBERS, judge_claims
-from trajbackdoor.report.document import table_rows
+from trajbackdoor.report.document import format_number, table_rows
 from trajbackdoor.report.figures import make_figures
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -99,6 +99,71 @@ def test_claims_follow_their_criteria_on_hand_built_tables() -> None:
     assert len(judge_claims(pd.DataFrame(easy))) == len(CLAIMS)
 
 
+def _claims_sections(rows: list[dict]) -> tuple[pd.DataFrame, list[str]]:
+    """The claims table and the text lines between it and the paper's numbers, of a hand-built table."""
+    sections = build_sections(pd.DataFrame(rows), {}, [])
+    start = next(i for i, s in enumerate(sections) if s.kind == "heading" and s.content == "The paper's claims")
+    end = next(i for i, s in enumerate(sections) if s.kind == "heading" and s.content.startswith("The paper's numbers"))
+    tables = [s.content for s in sections[start:end] if s.kind == "table"]
+    texts = [s.content for s in sections[start + 2 : end] if s.kind == "text"]
+    return (tables[0] if tables else pd.DataFrame()), texts
+
+
+def test_claims_of_experiments_without_a_run_are_named_below_the_table_not_listed() -> None:
+    table, texts = _claims_sections(_composite_rows(3.7, 6.7, 4.2) + _offroad_rows((0.05, 0.09, 0.17), (0.04,) * 3))
+    assert set(table["experiment"]) == {"composite", "offroad"}
+    assert len(table) == sum(claim.experiment in ("composite", "offroad") for claim in CLAIMS)
+    # a claim of an experiment that ran but lacks the points its criterion needs stays, as not enough data
+    never_zero = _composite_rows(3.7, 6.7, 4.2)
+    never_zero = [row for row in never_zero if row["ratio"] < 1.0]
+    kept, _ = _claims_sections(never_zero)
+    assert "not enough data" in set(
+        kept.loc[kept["paper's finding"] == "error never reaches 0 even at 100 %", "verdict"]
+    )
+    (line,) = texts
+    assert line.startswith(
+        "Not judged, no run of their experiment here: trigger-types (4 claims), multimodal (2 claims)"
+    )
+    assert "clustering (1 claim)" in line and "offroad" not in line and "composite" not in line
+
+    # per grid: the factor grid ran composite only, the plain grid composite and offroad
+    plain = _composite_rows(3.7, 6.7, 4.2) + _offroad_rows((0.05, 0.09, 0.17), (0.04,) * 3)
+    changed = [
+        {**row, "variant": "moving-targets", "run_key": row["run_key"] + "-mt"}
+        for row in _composite_rows(3.7, 6.7, 4.2)
+    ]
+    table, texts = _claims_sections(plain + changed)
+    assert set(table.loc[table["grid"] == "plain", "experiment"]) == {"composite", "offroad"}
+    assert set(table.loc[table["grid"] == "factor moving-targets", "experiment"]) == {"composite"}
+    assert "offroad (2 claims; grid factor moving-targets)" in texts[0]
+    assert "masking (2 claims)," in texts[0]  # missing from both grids: no grid named
+
+
+def test_the_paper_numbers_without_a_counterpart_are_counted_not_listed() -> None:
+    sections = build_sections(pd.DataFrame(_composite_rows(3.7, 6.7, 4.2)), {}, [])
+    start = next(
+        i for i, s in enumerate(sections) if s.kind == "heading" and s.content.startswith("The paper's numbers")
+    )
+    numbers, line = sections[start + 1].content, sections[start + 2].content
+    assert all(quantity.startswith(("clean model", "composite")) for quantity in numbers["quantity"])
+    composite_numbers = [n for n in PAPER_NUMBERS if n.quantity.startswith(("clean model", "composite"))]
+    assert len(numbers) == len(composite_numbers) and "n/a" not in set(numbers["this run"])
+    other = len(PAPER_NUMBERS) - len(composite_numbers)
+    assert line == f"The paper's other {other} numbers have no counterpart here: their experiments did not run."
+
+
+def test_a_report_without_any_experiment_of_the_paper_says_so() -> None:
+    factors_only = [_row("factors", "clean", 0.05, minADE_1=2.5, minFDE_1=5.0)]
+    table, texts = _claims_sections(factors_only)
+    assert table.empty
+    assert texts[0] == "No claim can be judged: none of the paper's experiments has a run here."
+    assert texts[1].startswith("Not judged, no run of their experiment here: trigger-types (4 claims)")
+    sections = build_sections(pd.DataFrame(factors_only), {}, [])
+    assert f"None of the paper's {len(PAPER_NUMBERS)} numbers has a counterpart here" in str(
+        [s.content for s in sections]
+    )
+
+
 def _check_images_in_chromium(html_file: Path, tmp_path: Path) -> tuple[int, int]:
     """Open a copy of the page (plus a probe script) headless; (images loaded, images) after load."""
     probe = (
@@ -154,16 +219,23 @@ def test_report_has_every_figure_table_and_claim(report_dir: Path) -> None:
     markdown = (report_dir / "report.md").read_text()
     for name in EXPECTED_FIGURES:
         assert f"(figures/{name}.png)" in markdown
+    ran = {"trigger-types", "composite", "multimodal", "qualitative", "offroad", "clustering"}  # the tiny grid's
     for claim in CLAIMS:
-        assert claim.finding in markdown
-    for number in PAPER_NUMBERS:
-        assert number.quantity in markdown
+        assert (claim.finding in markdown) == (claim.experiment in ran)
+    assert "Not judged, no run of their experiment here: masking (2 claims)." in markdown
+    results = pd.read_csv(report_dir / "results.csv")  # one seed: the points' means are its rows
+    measured = {n.quantity for n in PAPER_NUMBERS if format_number(n.select(results)) != "n/a"}
+    assert {n.quantity for n in PAPER_NUMBERS if n.quantity.startswith("masking")}.isdisjoint(measured)
+    for number in PAPER_NUMBERS:  # a row for each number with a counterpart, a count for the others
+        assert (number.quantity in markdown) == (number.quantity in measured)
+    other = len(PAPER_NUMBERS) - len(measured)
+    assert f"The paper's other {other} numbers have no counterpart here: their experiments did not run." in markdown
     assert "## Run configs" in markdown and '"limit_train_samples": 128' in markdown
     html = (report_dir / "report.html").read_text()
     assert html.count('src="data:image/png;base64,') == len(EXPECTED_FIGURES)
     assert "<img" in html and 'src="http' not in html and "figures/" not in html  # self-contained
     table = pd.read_csv(report_dir / "results.csv")
-    assert set(table["recipe"]) == {"trigger-types", "composite", "multimodal", "qualitative", "offroad", "clustering"}
+    assert set(table["recipe"]) == ran
 
 
 @pytest.mark.slow

@@ -26,7 +26,14 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from trajbackdoor.errors import ConfigError
-from trajbackdoor.report.claims import BASELINE_FACTOR, CLEAN_RISE, LEARNED_FACTOR, PAPER_NUMBERS, judge_claims
+from trajbackdoor.report.claims import (
+    BASELINE_FACTOR,
+    CLAIMS,
+    CLEAN_RISE,
+    LEARNED_FACTOR,
+    PAPER_NUMBERS,
+    judge_claims,
+)
 from trajbackdoor.report.document import Section, format_number, render_html, render_markdown
 from trajbackdoor.report.figures import caption, done_rows, is_variant_part, make_figures, table_parts
 
@@ -127,6 +134,23 @@ def experiment_table(table: pd.DataFrame, recipe: str) -> pd.DataFrame:
     return out
 
 
+def not_run_text(not_run: Mapping[str, Sequence[str]], all_parts: Sequence[str], part_column: str) -> str:
+    """One line naming the experiments whose claims were left out of the claims table: no run of them here.
+
+    A grid run with ``--factor`` or a single recipe has most of the paper's experiments missing by design;
+    a row of "not enough data" per claim of each would bury the few that are judged. ``not_run`` maps an
+    experiment to the parts (models, grids) without a run of it, out of ``all_parts``; the parts are named
+    only where some part has a run of it.
+    """
+    claims_of = {experiment: sum(claim.experiment == experiment for claim in CLAIMS) for experiment in not_run}
+    items = []
+    for experiment, parts in not_run.items():
+        count = f"{claims_of[experiment]} claim{'s' if claims_of[experiment] != 1 else ''}"
+        where = f"; {part_column} {', '.join(parts)}" if set(parts) != set(all_parts) else ""
+        items.append(f"{experiment} ({count}{where})")
+    return "Not judged, no run of their experiment here: " + ", ".join(items) + "."
+
+
 def _run_records(results: Path) -> list[dict[str, Any]]:
     from trajbackdoor.experiments.runner import iter_run_records
 
@@ -169,15 +193,23 @@ def build_sections(
             f"(vs the TAR) <= {LEARNED_FACTOR:g} x the same model's clean error and <= {BASELINE_FACTOR:g} x the "
             "clean model's error on the same triggered inputs; 'clean error raised' means more "
             f"than {100 * CLEAN_RISE:g} % above the clean model's. 'Not enough data' marks claims whose runs are "
-            "missing at this scale (the tiny scale runs reduced grids).",
+            "missing at this scale (the tiny scale runs reduced grids); the claims of an experiment with no run "
+            "here at all are named below the table instead.",
         ),
     ]
     per_model = table_parts(table)
     labels = [label for label, _ in per_model]
     part_column = "grid" if any(is_variant_part(label) for label in labels) else "model"
     claim_rows = []
+    not_run: dict[str, list[str]] = {}  # experiment -> the parts without a run of it
     for model, part in per_model:
+        experiments_here = set(part["recipe"]) if "recipe" in part else set()
         for claim, result in judge_claims(part):
+            if result.reproduced is None and claim.experiment not in experiments_here:
+                parts = not_run.setdefault(claim.experiment, [])
+                if (model or PLAIN) not in parts:
+                    parts.append(model or PLAIN)
+                continue
             observed = "; ".join(f"{name} = {format_number(value)}" for name, value in result.observed.items())
             claim_rows.append(
                 {
@@ -189,7 +221,12 @@ def build_sections(
                     "observed": observed,
                 }
             )
-    sections.append(Section("table", pd.DataFrame(claim_rows)))
+    if claim_rows:
+        sections.append(Section("table", pd.DataFrame(claim_rows)))
+    else:
+        sections.append(Section("text", "No claim can be judged: none of the paper's experiments has a run here."))
+    if not_run:
+        sections.append(Section("text", not_run_text(not_run, [label or PLAIN for label in labels], part_column)))
     sections.append(Section("heading", "The paper's numbers beside this run's", 2))
     number_rows = [
         {
@@ -203,7 +240,18 @@ def build_sections(
         }
         for n in PAPER_NUMBERS
     ]
-    sections.append(Section("table", pd.DataFrame(number_rows)))
+    measured = [row for row in number_rows if any(v != "n/a" for k, v in row.items() if k.startswith("this run"))]
+    if measured:
+        sections.append(Section("table", pd.DataFrame(measured)))
+    if len(measured) < len(number_rows):
+        missing = len(number_rows) - len(measured)
+        if not measured:
+            text = f"None of the paper's {missing} numbers has a counterpart here: their experiments did not run."
+        elif missing == 1:
+            text = "The paper's one other number has no counterpart here: its experiment did not run."
+        else:
+            text = f"The paper's other {missing} numbers have no counterpart here: their experiments did not run."
+        sections.append(Section("text", text))
     sections.append(Section("heading", "Figures", 2))
     for name, paths in figures.items():
         png = next(p for p in paths if p.suffix == ".png")
