@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
@@ -134,21 +135,88 @@ def experiment_table(table: pd.DataFrame, recipe: str) -> pd.DataFrame:
     return out
 
 
-def not_run_text(not_run: Mapping[str, Sequence[str]], all_parts: Sequence[str], part_column: str) -> str:
-    """One line naming the experiments whose claims were left out of the claims table: no run of them here.
+def claims_sections(parts: Sequence[tuple[str | None, pd.DataFrame]]) -> list[Section]:
+    """The claims table over the parts of :func:`table_parts`, and a line naming the experiments not run.
 
-    A grid run with ``--factor`` or a single recipe has most of the paper's experiments missing by design;
-    a row of "not enough data" per claim of each would bury the few that are judged. ``not_run`` maps an
-    experiment to the parts (models, grids) without a run of it, out of ``all_parts``; the parts are named
-    only where some part has a run of it.
+    A claim whose experiment has no run in a part is not a row of "not enough data" there: a grid run with
+    ``--factor`` or a single recipe misses most of the paper's experiments by design, and such rows would
+    bury the few that are judged. A claim of an experiment that ran but lacks the points its criterion
+    needs stays a row.
     """
-    claims_of = {experiment: sum(claim.experiment == experiment for claim in CLAIMS) for experiment in not_run}
+    names = [label or PLAIN for label, _ in parts]
+    part_column = "grid" if any(is_variant_part(label) for label, _ in parts) else "model"
+    labelled = [label for label, _ in parts] != [None]  # a plain grid of one model has no part column
+    rows = []
+    not_run: dict[str, list[str]] = {}  # experiment -> the parts without a run of it
+    for name, (_, part) in zip(names, parts, strict=True):
+        experiments_here = set(part["recipe"]) if "recipe" in part else set()
+        for claim, result in judge_claims(part):
+            if result.reproduced is None and claim.experiment not in experiments_here:
+                missing_from = not_run.setdefault(claim.experiment, [])
+                if name not in missing_from:
+                    missing_from.append(name)
+                continue
+            observed = "; ".join(f"{key} = {format_number(value)}" for key, value in result.observed.items())
+            rows.append(
+                {
+                    **({part_column: name} if labelled else {}),
+                    "experiment": claim.experiment,
+                    "paper's finding": claim.finding,
+                    "verdict": result.verdict,
+                    "criterion": result.criterion,
+                    "observed": observed,
+                }
+            )
+    if rows:
+        sections = [Section("table", pd.DataFrame(rows))]
+    else:
+        sections = [Section("text", "No claim can be judged: none of the paper's experiments has a run here.")]
+    if not_run:
+        sections.append(Section("text", not_run_text(not_run, names, part_column)))
+    return sections
+
+
+def not_run_text(not_run: Mapping[str, Sequence[str]], all_parts: Sequence[str], part_column: str) -> str:
+    """One line naming the experiments whose claims :func:`claims_sections` left out: no run of them here.
+
+    ``not_run`` maps an experiment to the parts (models, grids) without a run of it, out of ``all_parts``;
+    the parts are named only where some part has a run of it.
+    """
+    claims_of = Counter(claim.experiment for claim in CLAIMS)
     items = []
     for experiment, parts in not_run.items():
         count = f"{claims_of[experiment]} claim{'s' if claims_of[experiment] != 1 else ''}"
         where = f"; {part_column} {', '.join(parts)}" if set(parts) != set(all_parts) else ""
         items.append(f"{experiment} ({count}{where})")
     return "Not judged, no run of their experiment here: " + ", ".join(items) + "."
+
+
+def paper_numbers_sections(parts: Sequence[tuple[str | None, pd.DataFrame]]) -> list[Section]:
+    """The paper's numbers beside each part's, for the numbers some part has; a count of the others."""
+    labelled = [label for label, _ in parts] != [None]
+    columns = [f"this run: {label or PLAIN}" for label, _ in parts] if labelled else ["this run"]
+    rows = []
+    for number in PAPER_NUMBERS:
+        values = [number.select(part) for _, part in parts]
+        if all(format_number(value) == "n/a" for value in values):  # None or NaN: no counterpart
+            continue
+        rows.append(
+            {
+                "quantity": number.quantity,
+                "paper (nuScenes)": number.paper,
+                **{column: format_number(value) for column, value in zip(columns, values, strict=True)},
+                "unit": number.unit,
+            }
+        )
+    sections = [Section("table", pd.DataFrame(rows))] if rows else []
+    missing = len(PAPER_NUMBERS) - len(rows)
+    if not rows:
+        text = f"None of the paper's {missing} numbers has a counterpart here: their experiments did not run."
+    elif missing == 1:
+        text = "The paper's one other number has no counterpart here: its experiment did not run."
+    else:
+        text = f"The paper's other {missing} numbers have no counterpart here: their experiments did not run."
+    return sections + ([Section("text", text)] if missing else [])
 
 
 def _run_records(results: Path) -> list[dict[str, Any]]:
@@ -197,61 +265,10 @@ def build_sections(
             "here at all are named below the table instead.",
         ),
     ]
-    per_model = table_parts(table)
-    labels = [label for label, _ in per_model]
-    part_column = "grid" if any(is_variant_part(label) for label in labels) else "model"
-    claim_rows = []
-    not_run: dict[str, list[str]] = {}  # experiment -> the parts without a run of it
-    for model, part in per_model:
-        experiments_here = set(part["recipe"]) if "recipe" in part else set()
-        for claim, result in judge_claims(part):
-            if result.reproduced is None and claim.experiment not in experiments_here:
-                parts = not_run.setdefault(claim.experiment, [])
-                if (model or PLAIN) not in parts:
-                    parts.append(model or PLAIN)
-                continue
-            observed = "; ".join(f"{name} = {format_number(value)}" for name, value in result.observed.items())
-            claim_rows.append(
-                {
-                    **({part_column: model or PLAIN} if labels != [None] else {}),
-                    "experiment": claim.experiment,
-                    "paper's finding": claim.finding,
-                    "verdict": result.verdict,
-                    "criterion": result.criterion,
-                    "observed": observed,
-                }
-            )
-    if claim_rows:
-        sections.append(Section("table", pd.DataFrame(claim_rows)))
-    else:
-        sections.append(Section("text", "No claim can be judged: none of the paper's experiments has a run here."))
-    if not_run:
-        sections.append(Section("text", not_run_text(not_run, [label or PLAIN for label in labels], part_column)))
+    parts = table_parts(table)
+    sections += claims_sections(parts)
     sections.append(Section("heading", "The paper's numbers beside this run's", 2))
-    number_rows = [
-        {
-            "quantity": n.quantity,
-            "paper (nuScenes)": n.paper,
-            **{
-                "this run" if labels == [None] else f"this run: {model or PLAIN}": format_number(n.select(part))
-                for model, part in per_model
-            },
-            "unit": n.unit,
-        }
-        for n in PAPER_NUMBERS
-    ]
-    measured = [row for row in number_rows if any(v != "n/a" for k, v in row.items() if k.startswith("this run"))]
-    if measured:
-        sections.append(Section("table", pd.DataFrame(measured)))
-    if len(measured) < len(number_rows):
-        missing = len(number_rows) - len(measured)
-        if not measured:
-            text = f"None of the paper's {missing} numbers has a counterpart here: their experiments did not run."
-        elif missing == 1:
-            text = "The paper's one other number has no counterpart here: its experiment did not run."
-        else:
-            text = f"The paper's other {missing} numbers have no counterpart here: their experiments did not run."
-        sections.append(Section("text", text))
+    sections += paper_numbers_sections(parts)
     sections.append(Section("heading", "Figures", 2))
     for name, paths in figures.items():
         png = next(p for p in paths if p.suffix == ".png")
