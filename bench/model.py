@@ -4,6 +4,7 @@
     python bench/model.py --preset small --batch 64 --modes 1 # one preset
     python bench/model.py --preset paper --batch 64 --plain   # plain path too (stand-in for the reference)
     python bench/model.py --data DATASET                      # the loader on a dataset's train split
+    python bench/model.py --preset small --modes 1 --fixed-cost # per-step overhead against per-sample work
 
 Training = forward + loss + backward + gradient clipping + Adam step; inference = forward under
 no_grad in eval mode. Timings on a shared 2-core machine are noisy: each figure is the best of
@@ -14,6 +15,11 @@ counted), so the fast path, which does less work for the same function, counts f
 The loader line times ``batch_loader`` alone (shuffled index batches -> ``Dataset.take`` -> finiteness
 check -> ``Batch``) over a dataset's train split (``--data``) or, without one, in-memory arrays of
 the small preset's shapes; it must stay well above the training figure so it never bounds an epoch.
+
+``--fixed-cost`` splits a training step into what every step pays whatever its size (Python,
+dispatch, autograd bookkeeping: the per-batch overhead) and what each sample adds: the CPU time of a
+step at batch sizes 2, 16 and ``--batch``, fitted by least squares as fixed + per_sample x batch. Of
+the two, only the fixed part shrinks by removing per-batch overhead; the rest needs less or fused work.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from trajbackdoor.data.dataset import load_dataset
 from trajbackdoor.data.torch_data import ArraySource, batch_loader, source_length
 from trajbackdoor.models.autobot import AutoBotEgo, build_autobot
-from trajbackdoor.models.base import BATCH_ARRAYS
+from trajbackdoor.models.base import BATCH_ARRAYS, Batch
 from trajbackdoor.models.presets import PRESETS
 from trajbackdoor.models.synthetic import plausible_batch
 from trajbackdoor.models.wayformer import Wayformer, build_wayformer
@@ -63,10 +69,11 @@ def best_rates(
     return best_wall, best_cpu
 
 
-def bench(model: AutoBotEgo | Wayformer, label: str, args: argparse.Namespace) -> dict[str, float]:
+def bench_batch(model: AutoBotEgo | Wayformer, batch_size: int) -> Batch:
+    """The bench's fixed plausible batch in the model's shapes."""
     c = model.config
-    batch = plausible_batch(
-        args.batch,
+    return plausible_batch(
+        batch_size,
         history_frames=c.history_frames,
         future_frames=c.future_frames,
         max_agents=c.max_agents,
@@ -74,15 +81,46 @@ def bench(model: AutoBotEgo | Wayformer, label: str, args: argparse.Namespace) -
         lane_points=c.lane_points,
         seed=1,
     )
+
+
+def training_step(model: AutoBotEgo | Wayformer, batch: Batch) -> Callable[[], None]:
+    """One training step (forward, loss, backward, clipping, Adam) on ``batch``."""
     optimiser = torch.optim.Adam(model.parameters(), lr=7.5e-4, eps=1e-4, fused=True)
 
-    def train_step() -> None:
+    def step() -> None:
         model.train()
         loss, _ = model.loss(model(batch), batch)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
         optimiser.step()
+
+    return step
+
+
+def bench_fixed_cost(model: AutoBotEgo | Wayformer, args: argparse.Namespace) -> None:
+    """Per-step fixed cost and per-sample cost of training (CPU time per thread), by a linear fit."""
+    sizes = sorted({2, 16, args.batch})
+    step_ms = []
+    for size in sizes:
+        step = training_step(model, bench_batch(model, size))
+        rate = best_rates(step, size, args.warmup, args.steps, args.repeats, args.threads)[1]
+        step_ms.append(size / rate * 1000.0)
+        print(f"train step batch={size:<4}: {step_ms[-1]:7.2f} ms (cpu-time per thread)", flush=True)
+    per_sample_ms, fixed_ms = np.polyfit(np.array(sizes, dtype=float), np.array(step_ms), 1)
+    at_batch = fixed_ms + per_sample_ms * args.batch
+    print(
+        f"fit: {fixed_ms:.2f} ms fixed per step + {per_sample_ms:.3f} ms per sample; at batch {args.batch} the "
+        f"fixed part is {100 * fixed_ms / at_batch:.0f} % of a step (removing all of it: "
+        f"{at_batch / (at_batch - fixed_ms):.2f}x)",
+        flush=True,
+    )
+
+
+def bench(model: AutoBotEgo | Wayformer, label: str, args: argparse.Namespace) -> dict[str, float]:
+    c = model.config
+    batch = bench_batch(model, args.batch)
+    train_step = training_step(model, batch)
 
     def infer_step() -> None:
         model.eval()
@@ -155,6 +193,9 @@ def main() -> None:
     parser.add_argument("--plain", action="store_true", help="also time the plain (reference-like) path")
     parser.add_argument("--no-bf16", action="store_true", help="fast path in fp32")
     parser.add_argument("--compile", action="store_true", help="torch.compile the fast path's core")
+    parser.add_argument(
+        "--fixed-cost", action="store_true", help="fit a training step's time as fixed + per-sample x batch"
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--steps", type=int, default=5)
@@ -190,6 +231,9 @@ def bench_autobot(args: argparse.Namespace) -> None:
     n_params = sum(p.numel() for p in fast.parameters())
     print(f"AutoBot-Ego preset={args.preset} modes={args.modes}: {n_params:,} parameters, {args.threads} threads")
     print(f"load average before: {os.getloadavg()[0]:.1f} (other jobs on these cores make wall-clock figures noisy)")
+    if args.fixed_cost:
+        bench_fixed_cost(fast, args)
+        return
     fast_rates = bench(fast, "fast", args)
     if args.plain:
         plain = build_autobot(args.preset, modes=args.modes, fast=False)
