@@ -22,8 +22,8 @@ from trajbackdoor.learning_curve import (
 from trajbackdoor.report.document import Section
 from trajbackdoor.report.figures import done_rows, poisoned_model_runs
 
-#: The recipes whose poisoned models' curves are tabled (those the learning-curve figure draws, and factors).
-CURVE_RECIPES = ("composite", "factors")
+#: The recipes whose poisoned models' curves are tabled (those the learning-curve figure draws, factors and multimodal).
+CURVE_RECIPES = ("composite", "factors", "multimodal")
 
 
 def learning_curve_frame(table: pd.DataFrame, results: Path) -> pd.DataFrame:
