@@ -82,8 +82,9 @@ def test_fast_path_matches_plain_path_on_the_same_weights(modes: int) -> None:
     assert (p16.probs - ref.probs).abs().max() < 0.02
 
 
-def test_fast_path_gradients_match_plain_path() -> None:
-    plain = tiny(5, fast=False, dropout=0.0)
+@pytest.mark.parametrize("modes", [1, 5])
+def test_fast_path_gradients_match_plain_path(modes: int) -> None:
+    plain = tiny(modes, fast=False, dropout=0.0)
     fast = with_path(plain, True, bf16=False)
     batch = batch_for(6, seed=4)
     grads = []
@@ -93,8 +94,16 @@ def test_fast_path_gradients_match_plain_path() -> None:
         model.zero_grad()
         loss.backward()
         grads.append({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+    mode_branch = [name for name in grads[0] if name.startswith(("mode_", "mode_seeds"))]
+    assert mode_branch
+    if modes == 1:
+        # One mode: its probability is 1 whatever the logit, so the plain path's mode-branch gradients
+        # are exactly 0 and the fast path, which skips the branch, leaves them unset.
+        assert all(not bool(grads[0][name].any()) for name in mode_branch)
+        assert not any(name in grads[1] for name in mode_branch)
+        assert set(grads[1]) == set(grads[0]) - set(mode_branch)
     for name, g in grads[0].items():
-        assert torch.allclose(grads[1][name], g, atol=1e-3, rtol=1e-3), name
+        assert torch.allclose(grads[1].get(name, torch.zeros_like(g)), g, atol=1e-3, rtol=1e-3), name
 
 
 def test_fast_path_training_mode_has_the_same_output_distribution() -> None:

@@ -585,15 +585,32 @@ class AutoBotEgo(nn.Module):
                 if index == 1:
                     x = x + map_gate[..., None] * cross_attend(self.map_attn, x, segments, segment_valid, fast)
                 x = layer(x, history, history_valid, fast)
-            seeds = self.mode_seeds[None].to(self._body_dtype).expand(b, -1, -1).contiguous()  # [B, C, d]
-            modes = attend(self.mode_attn, seeds, history, history_valid, fast)
-            modes = modes + map_gate * attend(self.mode_map_attn, modes, segments, segment_valid, fast)
         out = self.output_head(x.float())  # fp32: positions are tens of metres
-        logits = self.mode_head(modes.float()).squeeze(-1)
         xy = out[..., :2]
         scale = F.softplus(out[..., 2:4]) + 0.01
         rho = 0.9 * torch.tanh(out[..., 4])
-        return xy, scale, rho, torch.softmax(logits, dim=-1)
+        if fast and c.modes == 1:
+            # A softmax over one mode is 1 whatever its logit, and its gradient exactly 0: the mode
+            # branch changes neither the output nor any parameter (Adam leaves a zero-gradient
+            # parameter where it is), so the fast path skips it (measured: 7-13 % of a training step).
+            return xy, scale, rho, xy.new_ones(b, 1)
+        return xy, scale, rho, self._mode_probabilities(history, history_valid, segments, segment_valid, map_gate)
+
+    def _mode_probabilities(
+        self,
+        history: torch.Tensor,
+        history_valid: torch.Tensor,
+        segments: torch.Tensor,
+        segment_valid: torch.Tensor,
+        map_gate: torch.Tensor,
+    ) -> torch.Tensor:
+        """Mode probabilities [B, C]: the learned mode seeds attend to the history, then to the lanes."""
+        fast = self.config.fast
+        with self._autocast(history.device):
+            seeds = self.mode_seeds[None].to(self._body_dtype).expand(history.shape[0], -1, -1).contiguous()
+            modes = attend(self.mode_attn, seeds, history, history_valid, fast)  # [B, C, d]
+            modes = modes + map_gate * attend(self.mode_map_attn, modes, segments, segment_valid, fast)
+        return torch.softmax(self.mode_head(modes.float()).squeeze(-1), dim=-1)
 
     def _encode_agents(self, hist_xy: torch.Tensor, hist_valid: torch.Tensor) -> torch.Tensor:
         """The target's encoded history [B, H, d] (in the body dtype)."""
