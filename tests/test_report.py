@@ -344,3 +344,15 @@ def test_every_ratio_of_a_grid_gets_its_own_colour() -> None:
     for count in (2, 5, 7, 12):
         colours = {to_hex(ratio_colour(index, count)) for index in range(count)}
         assert len(colours) == count
+
+
+def test_the_curve_table_names_each_runs_setting_in_one_column() -> None:
+    from trajbackdoor.report.curves import PLAIN_SETTING, curve_setting
+
+    grid_variant = pd.Series({"variant": "moving-targets", "factor": float("nan"), "ratio": 0.05})
+    factor_run = pd.Series({"variant": float("nan"), "factor": "loss-gaussian", "ratio": 0.05})
+    plain_grid = pd.Series({"variant": float("nan"), "factor": float("nan"), "ratio": 0.05})
+    no_axes = pd.Series({"ratio": 0.05})  # a grid whose table has neither column
+    assert curve_setting(grid_variant) == "moving-targets"
+    assert curve_setting(factor_run) == "loss-gaussian"
+    assert curve_setting(plain_grid) == PLAIN_SETTING == curve_setting(no_axes)

@@ -74,5 +74,8 @@ def test_a_two_seed_tiny_grid_gives_a_row_per_seed_and_the_spread(tmp_path: Path
     assert f"{low:.2f}-{high:.2f}" in text
     assert (report / "figures" / "learning_curves.png").exists()
     assert "When each poisoned model learned its backdoor" in text and "learned since epoch" in text
+    curve_rows = [line for line in text.splitlines() if line.startswith("| composite | plain | brake |")]
+    assert "| experiment | setting |" in text and len(curve_rows) == 2  # the 30 % model of each seed
+    assert not any("n/a" in line for line in curve_rows)
     record = json.loads(next((out / "composite").glob("*/result.json")).read_text())
     assert "seed" in record["axes"] and np.isfinite(trigger["minADE_1"]).all()

@@ -34,7 +34,8 @@ Two execution paths share one set of parameters (identical ``state_dict`` keys),
   the temporal layers run on the agent slots present at some frame only (padding is half the slots
   of SUMO data), a single query per row (the target's in the last social layer, the mode seeds)
   attends by broadcast products instead of thousands of one-row GEMMs, and the map scores are one
-  GEMM per sample.
+  GEMM per sample. With one mode the mode branch (seeds, their two attentions, the mode head) is
+  skipped: its softmax is 1 whatever the logit and its gradient exactly 0 (7-21 % of a K = 1 step).
   ``torch.compile`` is an option; on this CPU it compiled for minutes and ran slower, so it is off.
   Measured again with torch 2.13 on a variant without graph breaks (every agent row, dropout by
   ``torch.rand``), forward and loss compiled together, one thread, batch 64, K = 1: 507 training

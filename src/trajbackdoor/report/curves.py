@@ -25,6 +25,9 @@ from trajbackdoor.report.figures import done_rows, poisoned_model_runs
 #: The recipes whose poisoned models' curves are tabled (those the learning-curve figure draws, factors and multimodal).
 CURVE_RECIPES = ("composite", "factors", "multimodal")
 
+#: :func:`curve_setting` of a run of its recipe's own settings.
+PLAIN_SETTING = "plain"
+
 
 def learning_curve_frame(table: pd.DataFrame, results: Path) -> pd.DataFrame:
     """One row per poisoned model of :data:`CURVE_RECIPES` with a learning curve (empty when none has one)."""
@@ -38,12 +41,13 @@ def learning_curve_frame(table: pd.DataFrame, results: Path) -> pd.DataFrame:
                 summary = learned_epochs(read_curve(run))
                 axes = {
                     axis: row[axis]
-                    for axis in ("model", "variant", "response", "ratio", "factor", "seed")
+                    for axis in ("model", "response", "ratio", "seed")
                     if axis in row and pd.notna(row[axis])
                 }
                 rows.append(
                     {
                         "experiment": recipe,
+                        "setting": curve_setting(row),
                         **axes,
                         "epochs": summary["epochs"],
                         "first learned epoch": summary["first_learned_epoch"],
@@ -58,11 +62,24 @@ def learning_curve_frame(table: pd.DataFrame, results: Path) -> pd.DataFrame:
     frame = pd.DataFrame(rows)
     if frame.empty:
         return frame
-    order = [c for c in ("experiment", "model", "variant", "response", "factor", "ratio", "seed") if c in frame.columns]
+    order = [c for c in ("experiment", "model", "setting", "response", "ratio", "seed") if c in frame.columns]
     frame = frame.sort_values(order).reset_index(drop=True)
     for column in ("first learned epoch", "learned since epoch"):  # "-": never / not at the end
         frame[column] = [("-" if pd.isna(v) else str(int(v))) for v in frame[column]]
     return frame
+
+
+def curve_setting(row: pd.Series) -> str:
+    """What a curve's run changes against its recipe's plain grid: the grid variant (``--factor`` of a
+    recipe), else the factor a ``factors`` run varies, else ``plain`` (the recipe's own settings).
+
+    One column for both: a run has at most one of them, and two mostly empty columns read as
+    "not applicable" where the plain grid is meant.
+    """
+    for axis in ("variant", "factor"):
+        if axis in row and pd.notna(row[axis]) and str(row[axis]):
+            return str(row[axis])
+    return PLAIN_SETTING
 
 
 def insert_learning_curve_table(sections: Sequence[Section], table: pd.DataFrame, results: Path) -> list[Section]:
