@@ -279,3 +279,15 @@ def test_fast_lane_channels_and_keep_mask_match_their_plain_forms() -> None:
     keep = keep_mask(x, 0.1, scale=1.0 / 0.9)
     assert torch.equal(keep == 0.0, drop)  # the same bits: the complement of the bool mask
     assert torch.unique(keep).tolist() == [0.0, pytest.approx(1.0 / 0.9)]
+
+
+def test_keep_mask_in_bf16_and_at_the_ends_of_the_probability_range() -> None:
+    x = torch.ones(100_000)
+    torch.manual_seed(4)
+    keep32 = keep_mask(x, 0.3)
+    torch.manual_seed(4)
+    keep16 = keep_mask(x, 0.3, dtype=torch.bfloat16)
+    assert keep16.dtype == torch.bfloat16 and torch.equal(keep16.float(), keep32)
+    assert abs(float(keep32.mean()) - 0.7) < 0.01 and torch.unique(keep32).tolist() == [0.0, 1.0]
+    assert torch.equal(keep_mask(x, 1e-7, scale=2.0), torch.full_like(x, 2.0))  # rounds to p = 0: all kept
+    assert not bool(keep_mask(x, 1.0 - 1e-7).any())  # rounds to p = 1: all dropped

@@ -126,16 +126,22 @@ def dropout_mask(x: torch.Tensor, p: float) -> torch.Tensor:
     return _random_int16(x) < _drop_threshold(p)
 
 
-def keep_mask(x: torch.Tensor, p: float, scale: float = 1.0) -> torch.Tensor:
-    """``scale`` where kept and 0 where dropped (the complement of :func:`dropout_mask`), float32.
+def keep_mask(x: torch.Tensor, p: float, scale: float = 1.0, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """``scale`` where kept and 0 where dropped (the complement of :func:`dropout_mask`), in ``dtype``.
 
     A float mask: on this CPU, ops reading a bool tensor (``masked_fill``, ``where``, a product with
-    one) run ~20x slower than a float product, and were a tenth of a training step. The bits become
-    the integer k = bits - threshold + 1 (>= 1 kept, <= 0 dropped) and ``clamp(k * scale, 0, scale)``
-    is exactly ``scale`` or 0.
+    one) run ~20x slower than a float product, and were a tenth of a training step. The int16 bits,
+    clamped to [threshold - 1, threshold] and shifted by threshold - 1, are exactly 0 (dropped) or 1
+    (kept) before the one conversion to ``dtype``: half the memory traffic of the same in fp32 (a bf16
+    mask of a [768, 192] activation: 173 against 287 us). ``p`` in (0, 1).
     """
-    k = _random_int16(x).to(torch.float32).sub_(_drop_threshold(p) - 1)
-    return k.mul_(scale).clamp_(0.0, scale) if scale != 1.0 else k.clamp_(0.0, 1.0)
+    threshold = _drop_threshold(p)
+    if threshold <= -32768:  # p < 1/131072: every bit pattern is kept
+        return torch.full_like(x, scale, dtype=dtype)
+    if threshold > 32767:  # p > 1 - 1/131072: every one is dropped
+        return torch.zeros_like(x, dtype=dtype)
+    keep = _random_int16(x).clamp_(threshold - 1, threshold).sub_(threshold - 1).to(dtype)
+    return keep.mul_(scale) if scale != 1.0 else keep
 
 
 def fast_dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
@@ -146,7 +152,7 @@ def fast_dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     if x.dtype == torch.float32:
         return x * keep_mask(x, p, scale)  # one product forward, one backward
     # bf16: keep 0/1 (exact), then the fp32 scale as ``x * scale`` rounds it
-    return (x * keep_mask(x, p).to(x.dtype)) * scale
+    return (x * keep_mask(x, p, dtype=x.dtype)) * scale
 
 
 class _ShortSoftmax(torch.autograd.Function):
@@ -234,7 +240,7 @@ def attend(
             scores = torch.bmm(q, k_t)
         weights = softmax_last(scores)
         if dropout > 0.0:
-            weights = weights * keep_mask(weights, dropout).to(weights.dtype)
+            weights = weights * keep_mask(weights, dropout, dtype=weights.dtype)
         out = torch.bmm(weights, v.reshape(n * h, sk, hd)).view(n, h, sq, hd)
         if dropout > 0.0:
             out = out * (1.0 / (1.0 - dropout))
@@ -267,7 +273,7 @@ def _attend_one_query(
     weights = softmax_last(scores)
     dropout = mha.dropout if mha.training else 0.0
     if dropout > 0.0:
-        weights = weights * keep_mask(weights, dropout).to(weights.dtype)
+        weights = weights * keep_mask(weights, dropout, dtype=weights.dtype)
     out = (weights.transpose(1, 2)[..., None] * kv[:, :, 1]).sum(1)  # [N, heads, hd]
     if dropout > 0.0:
         out = out * (1.0 / (1.0 - dropout))
@@ -346,7 +352,7 @@ class DecoderLayer(nn.Module):
         p = mha.dropout if mha.training else 0.0
         if p > 0.0:
             shape = (batch_size, *weights.shape)
-            per_sample = weights[None] * keep_mask(torch.empty(shape, device=x.device), p).to(weights.dtype)
+            per_sample = weights[None] * keep_mask(torch.empty(shape, device=x.device), p, dtype=weights.dtype)
             out = (per_sample @ v[None]) * (1.0 / (1.0 - p))  # [B, C, h, T, hd]
         else:
             out = (weights @ v)[None]
