@@ -30,8 +30,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # Demo size (0.29 M parameters with 5 modes): d 64, 8 heads (4 for the map), 1 encoder block +
     # 2 decoder layers (the map attention sits before the second decoder layer), ff 192, on the
-    # default dataset shapes (64 lanes x 20 points). Fast path, batch 64, 2 quiet cores: ~590 training
-    # samples/s, so an epoch of 20k samples takes ~35 s (bench/model.py --preset small).
+    # default dataset shapes (64 lanes x 20 points). Fast path, batch 64, 2 quiet cores: ~620 training
+    # samples/s at K = 5 and ~1,350 at K = 1, so an epoch of 20k samples takes 15-35 s of training
+    # (bench/model.py --preset small --modes 1).
     "small": {
         "d_model": 64,
         "heads": 8,
