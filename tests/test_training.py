@@ -203,3 +203,17 @@ def test_bad_inputs_give_clear_errors(trained_run: Path, sumo_tiny: Dataset, tmp
         load_run(copy)
     with pytest.raises(ModelError, match="no such run"):
         load_run(tmp_path / "nowhere")
+
+
+def test_the_epoch_train_loss_is_the_sample_weighted_mean_of_the_steps(tmp_path: Path) -> None:
+    from trajbackdoor.models.synthetic import plausible_batch
+    from trajbackdoor.training import TrajectoryModule
+
+    model = MODELS["autobot-ego"](preset="small", modes=1, d_model=16, heads=2, map_heads=2, ff=32)
+    module = TrajectoryModule(model, TrainConfig(data=tmp_path, out=tmp_path / "run"))
+    batches = [plausible_batch(size, max_agents=8, max_lanes=64, lane_points=20, seed=size) for size in (3, 1)]
+    totals = [float(module.training_step(batch, index).detach()) for index, batch in enumerate(batches)]
+    means = module.train_epoch_means()
+    assert set(means) >= {"train/loss", "train/nll"}
+    assert means["train/loss"] == pytest.approx((3 * totals[0] + totals[1]) / 4, rel=1e-5)
+    assert means["train/loss"] != pytest.approx(sum(totals) / 2, rel=1e-3)  # not the plain mean of the steps

@@ -112,6 +112,11 @@ class TrajectoryModule(L.LightningModule):
         self.model: Any = model  # the registry's interface (forward, loss, trainable), not just a Module
         self.config = config
         self.noise = noise_by_name(config.noise)
+        # The training loss parts summed over the epoch's samples (value x batch size) and the sample
+        # count: kept here, not by ``self.log`` per step (Lightning's per-call bookkeeping was ~5 ms of a
+        # ~67 ms step of the small model, K = 1), and read once per epoch by :meth:`train_epoch_means`.
+        self._train_sums: dict[str, torch.Tensor] = {}
+        self._train_samples = 0
 
     def forward(self, batch: Batch) -> Prediction:
         return self.model(batch)
@@ -129,6 +134,7 @@ class TrajectoryModule(L.LightningModule):
         return batch
 
     def on_train_epoch_start(self) -> None:
+        self._train_sums, self._train_samples = {}, 0
         loader = self.trainer.train_dataloader
         sampler = getattr(loader, "sampler", None)
         if isinstance(sampler, BatchSampler):  # shuffle by the epoch number itself, resumed or not
@@ -147,12 +153,34 @@ class TrajectoryModule(L.LightningModule):
                 "lower the learning rate or check the data"
             )
         n = len(batch)
-        self.log(
-            "train/loss", total.detach(), on_step=False, on_epoch=True, batch_size=n, sync_dist=True, prog_bar=True
-        )
-        for name, value in parts.items():
-            self.log(f"train/{name}", value.detach(), on_step=False, on_epoch=True, batch_size=n, sync_dist=True)
+        for name, value in (("loss", total), *parts.items()):
+            weighted = value.detach() * n
+            self._train_sums[name] = self._train_sums[name] + weighted if name in self._train_sums else weighted
+        self._train_samples += n
         return total
+
+    def train_epoch_means(self) -> dict[str, float]:
+        """``train/<part>``: the epoch's sample-weighted mean of each loss part, over every device.
+
+        A collective on several devices (the sums and counts are reduced): every rank calls it.
+        """
+        if not self._train_sums:
+            return {}
+        names = list(self._train_sums)
+        sums = torch.stack(
+            [self._train_sums[name].float() for name in names] + [torch.tensor(float(self._train_samples))]
+        )
+        if self._trainer is not None:  # outside a Trainer: one process, nothing to reduce
+            sums = self.trainer.strategy.reduce(sums.to(self.device), reduce_op="sum")
+        return {f"train/{name}": float(value / sums[-1]) for name, value in zip(names, sums[:-1], strict=True)}
+
+    def on_train_epoch_end(self) -> None:
+        # the progress bar and any logger; log.csv reads train_epoch_means itself (callbacks run first)
+        loss = self._train_sums.get("loss")
+        if loss is not None and self._train_samples:
+            self.log(
+                "train/loss", loss / self._train_samples, on_step=False, on_epoch=True, prog_bar=True, sync_dist=True
+            )
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
         prediction = self.model(batch)
@@ -253,6 +281,8 @@ class RunRecorder(L.Callback):
 
     def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         values = {name: float(value) for name, value in trainer.callback_metrics.items()}
+        if isinstance(pl_module, TrajectoryModule):
+            values.update(pl_module.train_epoch_means())
         epoch = trainer.current_epoch
         monitored = values.get(f"val/{self.monitor}", float("nan"))
         improved = bool(np.isfinite(monitored) and monitored < self.best_value)
