@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import lightning.pytorch as L
@@ -20,7 +22,7 @@ from trajbackdoor.errors import DataError, ModelError
 from trajbackdoor.evaluation import evaluate_run
 from trajbackdoor.inference import load_run, predict
 from trajbackdoor.models.base import MODELS
-from trajbackdoor.run_config import TrainConfig, import_models
+from trajbackdoor.run_config import TrainConfig, import_models, read_config
 from trajbackdoor.training import resume_run, train
 
 QUICK = {"batch_size": 32, "limit_train_samples": 96, "limit_val_samples": 64, "progress": False}
@@ -137,6 +139,25 @@ def test_shuffling_depends_on_seed_and_epoch_only() -> None:
     assert not np.array_equal(first, np.concatenate(list(sampler)))
 
 
+@pytest.mark.parametrize("n_samples", [32, 513, 1001])
+def test_evaluation_shards_score_every_sample_once_in_equal_steps(n_samples: int) -> None:
+    world = 2
+    samplers = [
+        BatchSampler(np.arange(n_samples), 256, False, rank=r, world_size=world, every_sample=True)
+        for r in range(world)
+    ]
+    batches = [list(sampler) for sampler in samplers]
+    assert len(batches[0]) == len(batches[1]) == len(samplers[0]) >= 1  # the same number of steps per rank
+    assert all(0 < len(b) <= 256 for rank in batches for b in rank)
+    scored = np.concatenate([b for rank in batches for b in rank])
+    assert sorted(scored.tolist()) == list(range(n_samples))  # every sample once
+    # the training shards instead drop the remainder so that every step has a full batch per rank
+    train = [list(BatchSampler(np.arange(n_samples), 256, False, rank=r, world_size=world)) for r in range(world)]
+    assert len(train[0]) == len(train[1]) == (-(-n_samples // 256)) // world
+    with pytest.raises(DataError, match="3 processes"):
+        BatchSampler(np.arange(2), 256, False, rank=0, world_size=3, every_sample=True)
+
+
 def test_constant_velocity_baseline_runs_through_train_and_evaluate(sumo_tiny: Dataset, tmp_path: Path) -> None:
     import_models()
     if "constant-velocity" not in MODELS:
@@ -217,3 +238,21 @@ def test_the_epoch_train_loss_is_the_sample_weighted_mean_of_the_steps(tmp_path:
     assert set(means) >= {"train/loss", "train/nll"}
     assert means["train/loss"] == pytest.approx((3 * totals[0] + totals[1]) / 4, rel=1e-5)
     assert means["train/loss"] != pytest.approx(sum(totals) / 2, rel=1e-3)  # not the plain mean of the steps
+
+
+@pytest.mark.slow
+def test_two_cpu_processes_train_one_run(sumo_tiny: Dataset, tmp_path: Path) -> None:
+    # Lightning runs the command line again for the second device: that process must join the run
+    # the first one started (it used to refuse the existing run directory, exit 2)
+    run = tmp_path / "two-devices"
+    exe = Path(sys.executable).with_name("trajbackdoor")
+    args = ["train", "--data", str(sumo_tiny.path), "--out", str(run), "--modes", "1", "--epochs", "2"]
+    options = ["--batch-size", "16", "--limit-train", "64", "--limit-val", "32", "--devices", "2", "--no-progress"]
+    result = subprocess.run([str(exe), *args, *options], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.count("wrote") == 1  # printed by the first process only
+    rows = _log(run)
+    assert [int(r["epoch"]) for r in rows] == [0, 1]
+    assert all(np.isfinite(float(r["train_loss"])) and np.isfinite(float(r["val_minADE_1"])) for r in rows)
+    assert json.loads((run / "done.json").read_text())["epochs"] == 2
+    assert read_config(run).devices == 2

@@ -243,7 +243,9 @@ class SplitData(L.LightningDataModule):
     def val_dataloader(self) -> torch.utils.data.DataLoader[Batch]:
         rank, world = self._rank()
         c = self.config
-        return batch_loader(self.dataset, self.val_indices, 256, False, c.seed, c.num_workers, False, rank, world)
+        return batch_loader(
+            self.dataset, self.val_indices, 256, False, c.seed, c.num_workers, False, rank, world, every_sample=True
+        )
 
 
 class RunRecorder(L.Callback):
@@ -388,9 +390,10 @@ def train(config: TrainConfig, resume: bool = False, callbacks: Sequence[L.Callb
     """
     import_models()
     run_dir = Path(config.out).resolve()
+    launched = launched_rank()
     if resume:
         config = _resumed_config(run_dir, config)
-    elif run_dir.exists():
+    elif run_dir.exists() and not launched:  # another device's process joins the run that rank 0 started
         raise ConfigError(f"{run_dir}: run directory already exists; choose another --out, or pass --resume")
     dataset = load_dataset(config.data)
     shapes = shapes_of(dataset.config)
@@ -406,7 +409,7 @@ def train(config: TrainConfig, resume: bool = False, callbacks: Sequence[L.Callb
     L.seed_everything(config.seed, workers=True, verbose=False)
     model = build_model(config.model, kwargs)
     trainable = bool(getattr(model, "trainable", True)) and any(p.requires_grad for p in model.parameters())
-    if not resume:
+    if not (resume or launched):
         _start_run_dir(run_dir, config, dataset, kwargs, model, trainable)
     if not trainable:
         _record_untrained(run_dir, model, config, dataset, val_indices)
@@ -415,11 +418,13 @@ def train(config: TrainConfig, resume: bool = False, callbacks: Sequence[L.Callb
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     if not config.progress:  # library use (experiment grids): no banner lines per run
         logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
-    recorder = RunRecorder(run_dir, config.monitor, _learning_curve(run_dir, config, dataset))
+    recorder = RunRecorder(run_dir, config.monitor, _learning_curve(run_dir, config, dataset, record=not launched))
     trainer = L.Trainer(
         max_epochs=config.epochs,
         accelerator=config.accelerator,
         devices=config.devices,
+        # several devices: DDP, told that a model may leave parameters unused (AutoBot's mode branch at K = 1)
+        strategy="auto" if config.devices in (1, "1") else "ddp_find_unused_parameters_true",
         gradient_clip_val=config.grad_clip_norm,
         gradient_clip_algorithm="norm",
         deterministic="warn" if config.deterministic else False,
@@ -453,14 +458,26 @@ def train(config: TrainConfig, resume: bool = False, callbacks: Sequence[L.Callb
     return run_dir
 
 
-def _learning_curve(run_dir: Path, config: TrainConfig, dataset: Dataset) -> Any:
-    """The learning-curve subset of poisoned training data (None for clean data), recorded in the run."""
+def launched_rank() -> int:
+    """This process's local rank when Lightning's launcher started it for another device, else 0.
+
+    With several devices Lightning runs the same command line again per extra device, with
+    ``LOCAL_RANK`` set (the first process has none, or 0); those processes must join the run that
+    the first one started, not refuse its directory.
+    """
+    value = os.environ.get("LOCAL_RANK", "0")
+    return int(value) if value.isdigit() else 0
+
+
+def _learning_curve(run_dir: Path, config: TrainConfig, dataset: Dataset, record: bool = True) -> Any:
+    """The learning-curve subset of poisoned training data (None for clean data), recorded in the run
+    (``record``: by the first process only)."""
     if config.learning_curve_samples == 0:
         return None
     from trajbackdoor.learning_curve import SUBSET_FILE, build_subset
 
     subset = build_subset(dataset, config.val_split, config.learning_curve_samples, config.learning_curve_seed)
-    if subset is not None:
+    if subset is not None and record:
         write_json(run_dir / SUBSET_FILE, subset.record())
     return subset
 

@@ -64,7 +64,7 @@ def register(app: CliApp) -> None:
         import logging
 
         from trajbackdoor.run_config import config_from_mapping
-        from trajbackdoor.training import resume_run, train
+        from trajbackdoor.training import launched_rank, resume_run, train
 
         # after lightning is imported (it sets its own level then): no GPU/TPU banner, logger tip or "fit stopped"
         logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
@@ -98,7 +98,8 @@ def register(app: CliApp) -> None:
             if data is None:
                 raise typer.BadParameter("--data is required for a new run", param_hint="--data")
             run_dir = train(config_from_mapping(values, "command line"))
-        console.print(f"wrote {run_dir}")
+        if launched_rank() == 0:  # not once more per extra device
+            console.print(f"wrote {run_dir}")
 
 
 def _given(ctx: typer.Context, name: str) -> bool:

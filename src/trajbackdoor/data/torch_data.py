@@ -88,7 +88,10 @@ class BatchSampler(torch.utils.data.Sampler[NDArray[np.int64]]):
     """Index arrays of ``batch_size`` samples; shuffled by ``(seed, epoch)`` when ``shuffle``.
 
     Lightning calls :meth:`set_epoch` before every epoch. ``rank``/``world_size`` shard the batches
-    for multi-process training (each rank gets the same number of batches).
+    for multi-process training (each rank gets the same number of batches, the remainder dropped).
+    ``every_sample`` (evaluation passes on several ranks) keeps every sample instead: each rank takes
+    a contiguous share (sizes differ by at most one), cut into the same number of batches of at most
+    ``batch_size``, so each rank makes the same number of steps and every sample is scored once.
     """
 
     def __init__(
@@ -100,9 +103,12 @@ class BatchSampler(torch.utils.data.Sampler[NDArray[np.int64]]):
         drop_last: bool = False,
         rank: int = 0,
         world_size: int = 1,
+        every_sample: bool = False,
     ):
         if batch_size < 1:
             raise DataError(f"batch_size must be >= 1, got {batch_size}")
+        if every_sample and world_size > len(indices):
+            raise DataError(f"{len(indices)} samples cannot be shared by {world_size} processes: use fewer devices")
         self.indices = np.asarray(indices, dtype=np.int64)
         self.batch_size = batch_size
         self.shuffle = shuffle
@@ -110,6 +116,7 @@ class BatchSampler(torch.utils.data.Sampler[NDArray[np.int64]]):
         self.drop_last = drop_last
         self.rank = rank
         self.world_size = world_size
+        self.every_sample = every_sample
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -120,6 +127,9 @@ class BatchSampler(torch.utils.data.Sampler[NDArray[np.int64]]):
         if self.shuffle:
             generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
             indices = indices[torch.randperm(len(indices), generator=generator).numpy()]
+        if self.every_sample and self.world_size > 1:
+            share = np.array_split(indices, self.world_size)[self.rank]
+            return list(np.array_split(share, self._shared_batch_count()))
         n_full = len(indices) // self.batch_size
         stop = n_full * self.batch_size if self.drop_last else len(indices)
         batches = [indices[i : i + self.batch_size] for i in range(0, stop, self.batch_size)]
@@ -133,7 +143,14 @@ class BatchSampler(torch.utils.data.Sampler[NDArray[np.int64]]):
         # (the DataLoader creates its sampler iterator before that call)
         yield from self._all_batches()
 
+    def _shared_batch_count(self) -> int:
+        """Batches per rank with ``every_sample``: enough for the largest share."""
+        largest_share = -(-len(self.indices) // self.world_size)
+        return -(-largest_share // self.batch_size)
+
     def __len__(self) -> int:
+        if self.every_sample and self.world_size > 1:
+            return self._shared_batch_count()
         n = len(self.indices)
         count = n // self.batch_size if self.drop_last else -(-n // self.batch_size)
         return count // self.world_size if self.world_size > 1 else count
@@ -153,9 +170,10 @@ def batch_loader(
     drop_last: bool = False,
     rank: int = 0,
     world_size: int = 1,
+    every_sample: bool = False,
 ) -> torch.utils.data.DataLoader[Batch]:
-    """A ``DataLoader`` of :class:`Batch` objects over ``indices`` of ``source``."""
-    sampler = BatchSampler(indices, batch_size, shuffle, seed, drop_last, rank, world_size)
+    """A ``DataLoader`` of :class:`Batch` objects over ``indices`` of ``source`` (see :class:`BatchSampler`)."""
+    sampler = BatchSampler(indices, batch_size, shuffle, seed, drop_last, rank, world_size, every_sample)
     return torch.utils.data.DataLoader(
         BatchedSamples(source),
         sampler=sampler,
