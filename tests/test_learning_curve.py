@@ -150,3 +150,23 @@ def test_learned_epochs_says_when_a_backdoor_is_learned_and_whether_it_is_kept()
     # an epoch with no deviating TAR to judge (NaN share) has not learned it
     gap = learned_epochs(_curve([0.1, 0.2, 0.6, np.nan, 0.7, 0.8, 0.9, 0.9], clean))
     assert (gap["first_learned_epoch"], gap["learned_since_epoch"]) == (2, 4)
+
+
+def test_the_demo_marks_the_kept_weights_on_its_learning_curve_table() -> None:
+    from rich.console import Console
+
+    from trajbackdoor.demo import _learning_curve
+
+    def printed(run_name: str, best_epoch: int | None = None) -> list[str]:
+        run = copy_run(poisoned_run(), run_name)
+        if best_epoch is not None:
+            done = json.loads((run / "done.json").read_text())
+            (run / "done.json").write_text(json.dumps({**done, "best_epoch": best_epoch}))
+        console = Console(record=True, width=120)
+        _learning_curve(run, scratch(f"{run_name}-out"), console)
+        return [line for line in console.export_text().splitlines() if line.strip().startswith("│")]
+
+    rows = printed("demo-curve")  # best epoch 0, last epoch 1 (tests/curve_runs.py)
+    assert rows[0].rstrip(" │").endswith("best") and rows[1].rstrip(" │").endswith("last")
+    both = printed("demo-curve-same", best_epoch=1)
+    assert both[1].rstrip(" │").endswith("best + last") and not both[0].rstrip(" │").endswith(("best", "last"))

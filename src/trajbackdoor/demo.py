@@ -194,11 +194,12 @@ def _learning_curve(poisoned_run: Path, out: Path, console: Console) -> None:
     table = Table(
         title="trigger: vs the TAR (lower = learned); follows TAR: share ending nearer the TAR", title_justify="left"
     )
-    for name in ("epoch", "clean", "trigger", "trigger_vs_gt", "follows TAR", ""):
+    for name in ("epoch", "clean", "trigger", "trigger_vs_gt", "follows TAR", "weights kept"):
         table.add_column(name, justify="right")
     for row in rows:
         epoch = int(row["epoch"])
-        mark = "best" if best is not None and epoch == int(best) else ("last" if row is rows[-1] else "")
+        kept = ("best" if best is not None and epoch == int(best) else "", "last" if row is rows[-1] else "")
+        mark = " + ".join(name for name in kept if name)  # both on one epoch: "best + last"
         table.add_row(
             str(epoch),
             *(
