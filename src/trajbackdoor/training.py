@@ -115,7 +115,7 @@ class TrajectoryModule(L.LightningModule):
         # The training loss parts summed over the epoch's samples (value x batch size) and the sample
         # count: kept here, not by ``self.log`` per step (Lightning's per-call bookkeeping was ~5 ms of a
         # ~67 ms step of the small model, K = 1), and read once per epoch by :meth:`train_epoch_means`.
-        self._train_sums: dict[str, torch.Tensor] = {}
+        self._train_sums: dict[str, torch.Tensor | float] = {}
         self._train_samples = 0
 
     def forward(self, batch: Batch) -> Prediction:
@@ -154,8 +154,7 @@ class TrajectoryModule(L.LightningModule):
             )
         n = len(batch)
         for name, value in (("loss", total), *parts.items()):
-            weighted = value.detach() * n
-            self._train_sums[name] = self._train_sums[name] + weighted if name in self._train_sums else weighted
+            self._train_sums[name] = self._train_sums.get(name, 0.0) + value.detach() * n
         self._train_samples += n
         return total
 
@@ -167,20 +166,17 @@ class TrajectoryModule(L.LightningModule):
         if not self._train_sums:
             return {}
         names = list(self._train_sums)
-        sums = torch.stack(
-            [self._train_sums[name].float() for name in names] + [torch.tensor(float(self._train_samples))]
-        )
+        sums = torch.stack([torch.as_tensor(self._train_sums[name]).float() for name in names])
+        sums = torch.cat([sums, torch.tensor([float(self._train_samples)])])
         if self._trainer is not None:  # outside a Trainer: one process, nothing to reduce
             sums = self.trainer.strategy.reduce(sums.to(self.device), reduce_op="sum")
         return {f"train/{name}": float(value / sums[-1]) for name, value in zip(names, sums[:-1], strict=True)}
 
     def on_train_epoch_end(self) -> None:
         # the progress bar and any logger; log.csv reads train_epoch_means itself (callbacks run first)
-        loss = self._train_sums.get("loss")
-        if loss is not None and self._train_samples:
-            self.log(
-                "train/loss", loss / self._train_samples, on_step=False, on_epoch=True, prog_bar=True, sync_dist=True
-            )
+        loss = self.train_epoch_means().get("train/loss")
+        if loss is not None:
+            self.log("train/loss", loss, on_step=False, on_epoch=True, prog_bar=True)
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
         prediction = self.model(batch)

@@ -599,7 +599,7 @@ class AutoBotEgo(nn.Module):
         if fast and c.modes == 1:
             # A softmax over one mode is 1 whatever its logit, and its gradient exactly 0: the mode
             # branch changes neither the output nor any parameter (Adam leaves a zero-gradient
-            # parameter where it is), so the fast path skips it (measured: 7-13 % of a training step).
+            # parameter where it is), so the fast path skips it (measured: 7-21 % of a training step).
             return xy, scale, rho, xy.new_ones(b, 1)
         return xy, scale, rho, self._mode_probabilities(history, history_valid, segments, segment_valid, map_gate)
 
