@@ -14,6 +14,12 @@ so ``bound`` is the most a faster version of it could give the whole step:
   input (attention-weight dropout stays: it decides the attention path);
 * ``... and LayerNorm``: every LayerNorm returns its input as well. Together: the bound for fused
   dropout + residual + LayerNorm kernels;
+* ``attention cores``: every attention of the encoder and decoder (not the map fold's, not the
+  first decoder self-attention, computed once per batch) keeps its projections but replaces scores,
+  masks, softmax, dropout and the weighted sum by the query plus the mean value: the bound for
+  custom kernels of these attentions over 5-12 keys with 8-dimensional heads;
+* ``... and dropout, LayerNorm``: the three above together, the most that custom kernels for the
+  elementwise and attention work of the transformer layers could give (the GEMMs stay);
 * ``map encoder``: the lane vectors are the target's encoding broadcast to every lane;
 * ``decoder lane attention``: the decoder's attention to the lanes returns the mean lane vector;
 * ``encoder layers`` / ``decoder layers``: each layer returns its input.
@@ -38,11 +44,15 @@ from typing import Any
 from unittest import mock
 
 import torch
+import torch.nn.functional as F
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from model import bench_batch, training_step
 from trajbackdoor.models import autobot
 from trajbackdoor.models.autobot import AutoBotEgo, build_autobot
+
+#: what makes one part of a model's step free, as a context manager
+MakeFree = Callable[[AutoBotEgo], contextlib.AbstractContextManager[Any]]
 
 
 def _map_encoder_free(model: AutoBotEgo) -> contextlib.AbstractContextManager[Any]:
@@ -80,6 +90,18 @@ def _decoder_free(model: AutoBotEgo) -> contextlib.AbstractContextManager[Any]:
     return mock.patch.object(autobot.DecoderLayer, "forward", identity)
 
 
+def _attention_cores_free(model: AutoBotEgo) -> contextlib.AbstractContextManager[Any]:
+    def projections_only(
+        mha: Any, query: torch.Tensor, key: torch.Tensor, key_valid: Any, fast: bool, causal: bool = False
+    ) -> torch.Tensor:
+        d = query.shape[-1]
+        q = F.linear(query, mha.in_proj_weight[:d], mha.in_proj_bias[:d])
+        v = F.linear(key, mha.in_proj_weight[d:], mha.in_proj_bias[d:])[..., d:]
+        return mha.out_proj(q + v.mean(1, keepdim=True))
+
+    return mock.patch.object(autobot, "attend", projections_only)
+
+
 @contextlib.contextmanager
 def _dropout_free(model: AutoBotEgo, layer_norm_too: bool = False) -> Iterator[None]:
     with contextlib.ExitStack() as stack:
@@ -89,10 +111,24 @@ def _dropout_free(model: AutoBotEgo, layer_norm_too: bool = False) -> Iterator[N
         yield
 
 
+def _dropout_free_with_norm(model: AutoBotEgo) -> contextlib.AbstractContextManager[None]:
+    return _dropout_free(model, layer_norm_too=True)
+
+
+@contextlib.contextmanager
+def _together(model: AutoBotEgo, *parts: MakeFree) -> Iterator[None]:
+    with contextlib.ExitStack() as stack:
+        for make_free in parts:
+            stack.enter_context(make_free(model))
+        yield
+
+
 #: name -> what makes that part free for the model
-WHAT_IFS: dict[str, Callable[[AutoBotEgo], contextlib.AbstractContextManager[Any]]] = {
+WHAT_IFS: dict[str, MakeFree] = {
     "sublayer dropout": _dropout_free,
-    "... and LayerNorm": lambda model: _dropout_free(model, layer_norm_too=True),
+    "... and LayerNorm": _dropout_free_with_norm,
+    "attention cores": _attention_cores_free,
+    "... and dropout, LayerNorm": lambda model: _together(model, _attention_cores_free, _dropout_free_with_norm),
     "map encoder": _map_encoder_free,
     "decoder lane attention": _lane_attention_free,
     "encoder layers": _encoder_free,
@@ -129,7 +165,7 @@ def timed_step(model: AutoBotEgo, args: argparse.Namespace) -> Callable[[], floa
 
 def paired_ms(
     fresh: Callable[[], AutoBotEgo],
-    make_free: Callable[[AutoBotEgo], contextlib.AbstractContextManager[Any]],
+    make_free: MakeFree,
     args: argparse.Namespace,
 ) -> tuple[float, float]:
     """Best CPU ms per step (and thread) of the whole step and of the step with one part free, timed in turns.
