@@ -102,33 +102,33 @@ def _attention_cores_free(model: AutoBotEgo) -> contextlib.AbstractContextManage
     return mock.patch.object(autobot, "attend", projections_only)
 
 
-@contextlib.contextmanager
-def _dropout_free(model: AutoBotEgo, layer_norm_too: bool = False) -> Iterator[None]:
-    with contextlib.ExitStack() as stack:
-        stack.enter_context(mock.patch.object(autobot, "_drop", lambda module, x, fast: x))
-        if layer_norm_too:
-            stack.enter_context(mock.patch.object(torch.nn.LayerNorm, "forward", lambda self, x: x))
-        yield
+def _dropout_free(model: AutoBotEgo) -> contextlib.AbstractContextManager[Any]:
+    return mock.patch.object(autobot, "_drop", lambda module, x, fast: x)
 
 
-def _dropout_free_with_norm(model: AutoBotEgo) -> contextlib.AbstractContextManager[None]:
-    return _dropout_free(model, layer_norm_too=True)
+def _layer_norm_free(model: AutoBotEgo) -> contextlib.AbstractContextManager[Any]:
+    return mock.patch.object(torch.nn.LayerNorm, "forward", lambda self, x: x)
 
 
-@contextlib.contextmanager
-def _together(model: AutoBotEgo, *parts: MakeFree) -> Iterator[None]:
-    with contextlib.ExitStack() as stack:
-        for make_free in parts:
-            stack.enter_context(make_free(model))
-        yield
+def _together(*parts: MakeFree) -> MakeFree:
+    """Several parts made free at once."""
+
+    @contextlib.contextmanager
+    def all_free(model: AutoBotEgo) -> Iterator[None]:
+        with contextlib.ExitStack() as stack:
+            for make_free in parts:
+                stack.enter_context(make_free(model))
+            yield
+
+    return all_free
 
 
 #: name -> what makes that part free for the model
 WHAT_IFS: dict[str, MakeFree] = {
     "sublayer dropout": _dropout_free,
-    "... and LayerNorm": _dropout_free_with_norm,
+    "... and LayerNorm": _together(_dropout_free, _layer_norm_free),
     "attention cores": _attention_cores_free,
-    "... and dropout, LayerNorm": lambda model: _together(model, _attention_cores_free, _dropout_free_with_norm),
+    "... and dropout, LayerNorm": _together(_attention_cores_free, _dropout_free, _layer_norm_free),
     "map encoder": _map_encoder_free,
     "decoder lane attention": _lane_attention_free,
     "encoder layers": _encoder_free,
