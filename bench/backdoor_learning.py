@@ -5,7 +5,7 @@ Without a dataset, a SUMO dataset of the ``demo`` preset is simulated once into
 ``$TRAJBACKDOOR_BENCH_DIR`` (default ``/tmp/trajbackdoor-bench``) and reused. Each variant is one
 training on the same poisoned data (its own model options, epochs or poisoning); per variant the
 script prints the protocol's trigger and clean minADE_1 on 2,000 test samples, the trigger
-sensitivity (:mod:`trajbackdoor.diagnostics`) and the training wall time, and writes everything as
+sensitivity (:mod:`trajbackdoor.evaluation.diagnostics`) and the training wall time, and writes everything as
 JSON beside the runs.
 """
 
@@ -22,10 +22,10 @@ from common import simulated_dataset
 from trajbackdoor.attack import poison_dataset
 from trajbackdoor.attack.plausibility import Limits
 from trajbackdoor.data.dataset import load_dataset
-from trajbackdoor.diagnostics import trigger_sensitivity
-from trajbackdoor.evaluation import evaluate_backdoor
-from trajbackdoor.run_config import TrainConfig
-from trajbackdoor.training import train
+from trajbackdoor.evaluation.backdoor import evaluate_backdoor
+from trajbackdoor.evaluation.diagnostics import trigger_sensitivity
+from trajbackdoor.training.config import TrainConfig
+from trajbackdoor.training.trainer import train
 
 #: name -> what it changes: model_options, preset, epoch_factor, trigger_params, limits (of the poisoning)
 VARIANTS: dict[str, dict[str, Any]] = {

@@ -16,7 +16,7 @@ def simulated_dataset(preset: str, given: str | Path | None = None) -> Path:
     root = Path(os.environ.get("TRAJBACKDOOR_BENCH_DIR", "/tmp/trajbackdoor-bench"))
     path = root / f"sumo-grid-{preset}"
     if not path.exists():
-        from trajbackdoor.data.sumo import simulate_dataset, split_minutes
+        from trajbackdoor.data.sources.sumo import simulate_dataset, split_minutes
 
         root.mkdir(parents=True, exist_ok=True)
         print(f"simulating {path} ({preset} preset, once) ...", flush=True)

@@ -34,9 +34,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
 from nuscenes_fixture import LOCATION, write_nuscenes_fixture  # noqa: E402
-from trajbackdoor.data.av2 import import_av2  # noqa: E402
 from trajbackdoor.data.dataset import SampleConfig  # noqa: E402
-from trajbackdoor.data.nuscenes import (  # noqa: E402
+from trajbackdoor.data.sources.av2 import import_av2  # noqa: E402
+from trajbackdoor.data.sources.nuscenes import (  # noqa: E402
     build_scene_samples,
     challenge_tokens,
     import_nuscenes,

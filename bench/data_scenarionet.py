@@ -13,7 +13,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from trajbackdoor.data.scenarionet import import_scenarionet, load_scenario_pickle, scenario_files
+from trajbackdoor.data.sources.scenarionet import import_scenarionet, load_scenario_pickle, scenario_files
 
 REPO = Path(__file__).resolve().parents[1]
 

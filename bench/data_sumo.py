@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import trajbackdoor
-from trajbackdoor.data import sumo
+from trajbackdoor.data.sources import sumo
 
 
 def rss_mib() -> tuple[float, float]:

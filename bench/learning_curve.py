@@ -21,9 +21,9 @@ import torch
 from common import simulated_dataset
 from trajbackdoor.attack import poison_dataset
 from trajbackdoor.data.dataset import load_dataset
-from trajbackdoor.learning_curve import build_subset
-from trajbackdoor.run_config import TrainConfig
-from trajbackdoor.training import train
+from trajbackdoor.evaluation.learning_curve import build_subset
+from trajbackdoor.training.config import TrainConfig
+from trajbackdoor.training.trainer import train
 
 
 def main() -> None:

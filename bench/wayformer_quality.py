@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import Any
 
 from trajbackdoor.data.dataset import load_dataset
-from trajbackdoor.evaluation import evaluate_run
-from trajbackdoor.run_config import TrainConfig
-from trajbackdoor.training import train
+from trajbackdoor.evaluation.backdoor import evaluate_run
+from trajbackdoor.training.config import TrainConfig
+from trajbackdoor.training.trainer import train
 
 #: variant -> (model, model_options)
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {

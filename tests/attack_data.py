@@ -33,14 +33,14 @@ def scratch(name: str) -> Path:
 
 @functools.cache
 def tiny_sumo() -> Path:
-    from trajbackdoor.data.sumo import simulate_dataset, split_minutes
+    from trajbackdoor.data.sources.sumo import simulate_dataset, split_minutes
 
     return simulate_dataset(_ROOT / "sumo-tiny", network="grid", minutes=split_minutes("grid", preset="tiny"), seed=0)
 
 
 @functools.cache
 def nuscenes(src: Path) -> Path:
-    from trajbackdoor.data.scenarionet import import_scenarionet
+    from trajbackdoor.data.sources.scenarionet import import_scenarionet
 
     return import_scenarionet(src, _ROOT / "nuscenes", split="train").path
 

@@ -16,8 +16,8 @@ from pathlib import Path
 from attack_data import scratch, tiny_sumo
 from trajbackdoor import load_dataset
 from trajbackdoor.attack import poison_dataset
-from trajbackdoor.run_config import TrainConfig
-from trajbackdoor.training import train
+from trajbackdoor.training.config import TrainConfig
+from trajbackdoor.training.trainer import train
 
 TINY_MODEL = {"d_model": 16, "heads": 2, "map_heads": 2, "ff": 32, "encoder_blocks": 1}
 #: the TAR parameter the data is poisoned with (not the default)

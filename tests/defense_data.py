@@ -142,8 +142,8 @@ def defense_paths() -> dict[str, Path]:
 def _build_defense_paths() -> dict[str, Path]:
     from attack_data import scratch, tiny_sumo
     from trajbackdoor.attack.poison import poison_dataset
-    from trajbackdoor.run_config import TrainConfig
-    from trajbackdoor.training import train
+    from trajbackdoor.training.config import TrainConfig
+    from trajbackdoor.training.trainer import train
 
     poisoned = poison_dataset(tiny_sumo(), "composite", "brake", 0.1, 0, scratch("defense-cb10"))
     quick = {"progress": False, "learning_curve_samples": 0, "batch_size": 32}

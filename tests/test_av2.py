@@ -9,11 +9,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from trajbackdoor.cli import main
-from trajbackdoor.data.av2 import import_av2, infer_split, scenario_dirs
+from trajbackdoor import attack
+from trajbackdoor.cli.app import main
+from trajbackdoor.core.errors import DataError
+from trajbackdoor.core.geometry import global_to_local, local_to_global
 from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, Dataset, SampleConfig, load_dataset
-from trajbackdoor.errors import DataError
-from trajbackdoor.geometry import global_to_local, local_to_global
+from trajbackdoor.data.sources.av2 import import_av2, infer_split, scenario_dirs
 
 
 @pytest.fixture(scope="module")
@@ -109,14 +110,12 @@ def test_cli_imports(av2_scenario_dir: Path, tmp_path: Path) -> None:
 
 def test_a_brake_tar_faster_than_a_stopping_target_is_skipped(imported: Dataset) -> None:
     """This scenario's target stops within 2 s: braking to rest over 6 s would be faster than the truth."""
-    attack = pytest.importorskip("trajbackdoor.attack")
     triggered = attack.make_triggered(imported, np.arange(len(imported)), "composite", "brake", seed=0)
     assert triggered.indices.tolist() == [] and triggered.skipped == {"response_speed": 1}
 
 
 @pytest.mark.parametrize(("trigger", "response"), [("composite", "curve"), ("spatial-front", "curve")])
 def test_attack_applies_to_av2_samples(imported: Dataset, trigger: str, response: str) -> None:
-    attack = pytest.importorskip("trajbackdoor.attack")
     triggered = attack.make_triggered(imported, np.arange(len(imported)), trigger, response, seed=0)
     assert triggered.indices.tolist() == [0] and not triggered.skipped
     before = imported.take([0])
@@ -135,7 +134,7 @@ def test_attack_applies_to_av2_samples(imported: Dataset, trigger: str, response
 
 
 def test_fast_loader_equals_av2_loader(av2_scenario_dir: Path, tmp_path: Path) -> None:
-    from trajbackdoor.data.av2 import scenario_sample
+    from trajbackdoor.data.sources.av2 import scenario_sample
 
     config = SampleConfig()
     _, _, fast, _ = scenario_sample(av2_scenario_dir, config, "val", loader="fast")

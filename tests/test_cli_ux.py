@@ -21,8 +21,8 @@ import typer
 from rich.console import Console
 
 from attack_data import scratch, tiny_sumo
-from trajbackdoor.cli import build_app
-from trajbackdoor.commands.data_info import render
+from trajbackdoor.cli.app import build_app
+from trajbackdoor.cli.data_info import render
 from trajbackdoor.data.dataset import Dataset, load_dataset
 from trajbackdoor.report.summary import summarize_dataset
 
@@ -39,7 +39,7 @@ def _run(args: list[str], columns: int = 80, timeout_s: float = 300) -> subproce
 def test_building_the_cli_imports_no_heavy_module() -> None:
     """``--help`` (and every command's start) builds the whole app: it must not pay for torch or Lightning."""
     code = (
-        "import sys\nfrom trajbackdoor.cli import build_app\nbuild_app()\n"
+        "import sys\nfrom trajbackdoor.cli.app import build_app\nbuild_app()\n"
         f"print(','.join(m for m in {HEAVY_MODULES!r} if m in sys.modules))"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
@@ -47,7 +47,7 @@ def test_building_the_cli_imports_no_heavy_module() -> None:
 
 
 def test_train_help_names_every_masking_noise() -> None:
-    from trajbackdoor.commands.train import NOISE_NAMES
+    from trajbackdoor.cli.train import NOISE_NAMES
     from trajbackdoor.defenses.masking import NOISES
 
     assert tuple(NOISES) == NOISE_NAMES
@@ -198,7 +198,7 @@ def test_a_trigger_parameter_of_the_wrong_type_is_named(tmp_path: Path) -> None:
 def test_a_parameter_type_check_accepts_what_the_field_means() -> None:
     from trajbackdoor.attack.responses import make_response
     from trajbackdoor.attack.triggers import make_trigger
-    from trajbackdoor.errors import ConfigError
+    from trajbackdoor.core.errors import ConfigError
 
     assert make_trigger("spatial-front", {"distance_m": 30}).distance_m == 30.0
     assert make_trigger("brake", {"max_lane_segments": 16.0}).max_lane_segments == 16
@@ -226,7 +226,7 @@ def test_list_models_shows_every_model_its_presets_and_sizes() -> None:
     from trajbackdoor.data.dataset import SampleConfig
     from trajbackdoor.models.base import MODELS
     from trajbackdoor.models.presets import PRESETS, WAYFORMER_PRESETS
-    from trajbackdoor.run_config import TrainConfig, build_model, import_models, model_kwargs, shapes_of
+    from trajbackdoor.training.config import TrainConfig, build_model, import_models, model_kwargs, shapes_of
 
     result = _run(["list", "models"], columns=120)
     assert result.returncode == 0, result.stderr
@@ -301,7 +301,7 @@ def test_plot_predictions_marks_the_trigger_agent(
     quiet_run: tuple[subprocess.CompletedProcess[str], Path], tmp_path: Path
 ) -> None:
     from trajbackdoor.attack import poison_dataset
-    from trajbackdoor.evaluation import evaluate_run
+    from trajbackdoor.evaluation.backdoor import evaluate_run
 
     _, run = quiet_run
     poisoned = load_dataset(

@@ -11,6 +11,8 @@ import pandas as pd
 import pytest
 
 from trajbackdoor import load_dataset
+from trajbackdoor.core.errors import DataError
+from trajbackdoor.core.io import atomic_directory
 from trajbackdoor.data.dataset import (
     FORMAT_VERSION,
     META_COLUMNS,
@@ -19,11 +21,9 @@ from trajbackdoor.data.dataset import (
     OverlaidArray,
     SampleConfig,
     array_specs,
-    atomic_directory,
     write_overlay,
 )
-from trajbackdoor.data.scenarionet import import_scenarionet
-from trajbackdoor.errors import DataError
+from trajbackdoor.data.sources.scenarionet import import_scenarionet
 
 N_BASE = 6
 
@@ -345,7 +345,7 @@ def test_summary_of_clean_and_poisoned(base: Dataset, tmp_path: Path) -> None:
 
 
 def test_data_info_cli(base: Dataset, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from trajbackdoor.cli import main
+    from trajbackdoor.cli.app import main
 
     path, _ = _poison(base, tmp_path / "poisoned", [4, 1])
     main(["data", "info", str(path)])
@@ -365,7 +365,7 @@ def test_plot_scene(base: Dataset, tmp_path: Path, capsys: pytest.CaptureFixture
     import matplotlib.image
     import matplotlib.pyplot as plt
 
-    from trajbackdoor.cli import main
+    from trajbackdoor.cli.app import main
     from trajbackdoor.report.scenes import plot_scene
 
     out = tmp_path / "scene.png"

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from defense_data import TRIGGER_SLOT, PlantedBackdoorModel, defense_setup, planted_arrays, single_thread
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.defenses.counterfactual import CounterfactualRemoval
 from trajbackdoor.defenses.evaluator import auroc
 from trajbackdoor.defenses.model_access import pair_arrays, predictions, remove_agents
-from trajbackdoor.errors import ConfigError
 
 __all__ = ["defense_setup", "single_thread"]  # fixtures
 
@@ -111,7 +111,7 @@ def test_cli_counterfactual_on_a_poisoned_dataset(defense_setup: dict[str, Path]
     Constant velocity ignores every neighbour, so no removal moves a prediction: nothing may be
     flagged, and every mitigated prediction is the original.
     """
-    from trajbackdoor.cli import main
+    from trajbackdoor.cli.app import main
 
     out = tmp_path / "cf"
     code = main(

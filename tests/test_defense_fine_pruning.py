@@ -11,13 +11,13 @@ import pytest
 import torch
 
 from defense_data import defense_setup, single_thread
-from trajbackdoor.cli import main
+from trajbackdoor.cli.app import main
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.data.dataset import load_dataset
 from trajbackdoor.defenses.fine_pruning import fine_tune, prunable_layer, prune_units, unit_activations
 from trajbackdoor.defenses.model_access import model_arrays, predictions
-from trajbackdoor.errors import ConfigError
-from trajbackdoor.inference import load_run
 from trajbackdoor.models.baselines import build_constant_velocity
+from trajbackdoor.training.inference import load_run
 
 __all__ = ["defense_setup", "single_thread"]  # fixtures
 

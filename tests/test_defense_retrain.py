@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from defense_data import defense_setup, single_thread
-from trajbackdoor.cli import main
+from trajbackdoor.cli.app import main
 from trajbackdoor.data.dataset import REMOVED_SPLIT, load_dataset
 from trajbackdoor.defenses.base import poisoned_rows
 from trajbackdoor.defenses.leaderboard import PLANS, leaderboard_row

@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from defense_data import TRIGGER_SLOT, PlantedBackdoorModel, defense_setup, planted_arrays, single_thread
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.defenses.evaluator import auroc
 from trajbackdoor.defenses.model_access import social_attention
 from trajbackdoor.defenses.social_attention import SocialAttentionFilter
-from trajbackdoor.errors import ConfigError
 from trajbackdoor.models.autobot import build_autobot, with_path
 from trajbackdoor.models.baselines import build_constant_velocity
 from trajbackdoor.models.synthetic import plausible_batch
@@ -68,7 +68,7 @@ def test_a_model_without_social_attention_is_refused() -> None:
 
 
 def test_cli_social_attention_on_a_trained_autobot(defense_setup: dict[str, Path], tmp_path: Path) -> None:
-    from trajbackdoor.cli import main
+    from trajbackdoor.cli.app import main
 
     out = tmp_path / "sa"
     args = ["defend", "social-attention", "--data", str(defense_setup["poisoned"])]

@@ -79,7 +79,7 @@ def test_pseudo_classes_group_similar_futures_deterministically() -> None:
 
 @pytest.mark.parametrize("name", ["spectral", "activation-clustering"])
 def test_cli_runs_on_a_trained_run(name: str, defense_setup: dict[str, Path], tmp_path: Path) -> None:
-    from trajbackdoor.cli import main
+    from trajbackdoor.cli.app import main
 
     out = tmp_path / name
     args = ["defend", name, "--data", str(defense_setup["poisoned"]), "--run", str(defense_setup["autobot_run"])]

@@ -10,7 +10,8 @@ import pandas as pd
 import pytest
 import shapely
 
-from trajbackdoor.cli import main
+from trajbackdoor.cli.app import main
+from trajbackdoor.core.errors import ConfigError, DataError
 from trajbackdoor.data.dataset import Dataset, DatasetWriter, SampleConfig, empty_arrays, load_dataset, write_overlay
 from trajbackdoor.data.maps import RoadMap
 from trajbackdoor.defenses.base import (
@@ -34,7 +35,6 @@ from trajbackdoor.defenses.clustering import (
 from trajbackdoor.defenses.evaluator import evaluate_report, evaluate_scores, inspection_curve
 from trajbackdoor.defenses.offroad import OffroadDefense
 from trajbackdoor.defenses.runner import defend_to_directory
-from trajbackdoor.errors import ConfigError, DataError
 
 CONFIG = SampleConfig(max_agents=2, max_lanes=2, lane_points=4)
 T = CONFIG.future_frames
@@ -405,7 +405,7 @@ def test_cli_defend_offroad_and_list_defenses(
 
 @pytest.fixture(scope="module")
 def nuscenes_dataset(scenarionet_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from trajbackdoor.data.scenarionet import import_scenarionet
+    from trajbackdoor.data.sources.scenarionet import import_scenarionet
 
     out = tmp_path_factory.mktemp("nuscenes") / "clean"
     import_scenarionet(scenarionet_dir, out, split="train")
@@ -445,7 +445,7 @@ def test_demo_defenses_write_and_print_both_reports(
 ) -> None:
     from rich.console import Console
 
-    from trajbackdoor.commands.defend import run_demo_defenses
+    from trajbackdoor.cli.defend import run_demo_defenses
 
     console = Console(record=True, width=200)
     outcomes = run_demo_defenses(three_groups[1], tmp_path, console)

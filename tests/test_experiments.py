@@ -17,8 +17,8 @@ import pytest
 from typer.testing import CliRunner
 
 from tiny_grid import CLI_ARGS, cli, ray_results
-from trajbackdoor.cli import build_app
-from trajbackdoor.errors import ConfigError
+from trajbackdoor.cli.app import build_app
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.experiments.executors import InProcessExecutor
 from trajbackdoor.experiments.recipes import (
     EXTRA_RECIPES,

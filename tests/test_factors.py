@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.data.dataset import load_dataset
-from trajbackdoor.errors import ConfigError
 from trajbackdoor.experiments.recipes import FACTORS, expand_recipe, filter_runs, get_scale, with_factor
 from trajbackdoor.experiments.runner import load_results_table, run_recipe
 from trajbackdoor.experiments.tasks import Node

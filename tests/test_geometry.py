@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trajbackdoor.geometry import (
+from trajbackdoor.core.geometry import (
     arc_length,
     global_to_local,
     headings_from_positions,

@@ -17,9 +17,9 @@ from attack_data import scratch, tiny_sumo
 from curve_runs import CURVE_SAMPLES, LATERAL_ACCEL_MPS2, copy_run, poisoned_data, poisoned_run, train_tiny
 from trajbackdoor import cli, load_dataset
 from trajbackdoor.attack import make_triggered
-from trajbackdoor.learning_curve import COLUMNS, follow_share, learned_epochs, subset_of_run
-from trajbackdoor.run_config import TrainConfig
-from trajbackdoor.training import train
+from trajbackdoor.evaluation.learning_curve import COLUMNS, follow_share, learned_epochs, subset_of_run
+from trajbackdoor.training.config import TrainConfig
+from trajbackdoor.training.trainer import train
 
 
 def _cli(args: list[str]) -> int:

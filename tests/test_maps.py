@@ -9,10 +9,10 @@ import pytest
 import shapely
 
 from trajbackdoor import load_dataset
+from trajbackdoor.core.errors import DataError
+from trajbackdoor.core.geometry import local_to_global
 from trajbackdoor.data.maps import RoadMap
-from trajbackdoor.data.scenarionet import import_scenarionet
-from trajbackdoor.errors import DataError
-from trajbackdoor.geometry import local_to_global
+from trajbackdoor.data.sources.scenarionet import import_scenarionet
 
 
 def _arc(centre: tuple[float, float], radius: float, start_rad: float, stop_rad: float, n: int = 40) -> np.ndarray:

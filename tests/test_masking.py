@@ -11,13 +11,13 @@ import torch
 from torch import nn
 
 from trajbackdoor.data.dataset import AGENT_PADDING, Dataset, load_dataset
-from trajbackdoor.data.sumo import simulate_dataset
+from trajbackdoor.data.sources.sumo import simulate_dataset
 from trajbackdoor.data.torch_data import BatchedSamples
 from trajbackdoor.defenses.masking import MASK_AGENT_PROBABILITY, NOISES, drop_past, mask_agents, mask_half_past
-from trajbackdoor.inference import predict
 from trajbackdoor.models.base import MODELS, Batch, Prediction
-from trajbackdoor.run_config import TrainConfig
-from trajbackdoor.training import mirror_y, train
+from trajbackdoor.training.config import TrainConfig
+from trajbackdoor.training.inference import predict
+from trajbackdoor.training.trainer import mirror_y, train
 
 
 @pytest.fixture(scope="module")

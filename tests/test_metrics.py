@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trajbackdoor import metrics
+from trajbackdoor.evaluation import metrics
 
 T = 12
 

@@ -9,7 +9,7 @@ import itertools
 import pytest
 import torch
 
-from trajbackdoor.errors import ModelError
+from trajbackdoor.core.errors import ModelError
 from trajbackdoor.models.autobot import (
     AutoBotEgo,
     build_autobot,

@@ -20,17 +20,18 @@ from nuscenes_fixture import (
     arcline_paths,
     write_nuscenes_fixture,
 )
-from trajbackdoor.cli import main
+from trajbackdoor import attack
+from trajbackdoor.cli.app import main
+from trajbackdoor.core.errors import DataError
+from trajbackdoor.core.geometry import local_to_global
 from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, Dataset, SampleConfig, load_dataset
-from trajbackdoor.data.nuscenes import (
+from trajbackdoor.data.sources.nuscenes import (
     NUSCENES_TABLES,
     challenge_split_name,
     import_nuscenes,
     load_nuscenes,
     work_dir_for,
 )
-from trajbackdoor.errors import DataError
-from trajbackdoor.geometry import local_to_global
 
 
 @pytest.fixture(scope="module")
@@ -244,7 +245,6 @@ def test_cli_imports(fixture: NuScenesFixture, tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(("trigger", "response"), [("composite", "brake"), ("spatial-front", "curve")])
 def test_attack_applies_to_nuscenes_samples(imported: Dataset, trigger: str, response: str) -> None:
-    attack = pytest.importorskip("trajbackdoor.attack")
     rows = np.arange(len(imported))
     triggered = attack.make_triggered(imported, rows, trigger, response, seed=0)
     assert len(triggered.indices) >= 1

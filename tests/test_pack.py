@@ -7,7 +7,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from trajbackdoor.errors import ConfigError
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.experiments.pack import pack_results
 from trajbackdoor.experiments.runner import CACHE_DIR, run_recipe
 from trajbackdoor.experiments.tasks import node_dir, read_node

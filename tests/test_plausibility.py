@@ -13,7 +13,7 @@ from trajbackdoor.attack.plausibility import G_MPS2, Limits, check_response, che
 from trajbackdoor.attack.poison import make_triggered
 from trajbackdoor.attack.responses import BrakeResponse, CurveResponse
 from trajbackdoor.attack.triggers import TRIGGER_VEHICLE_SIZE_M, TRIGGERS
-from trajbackdoor.cli import main
+from trajbackdoor.cli.app import main
 from trajbackdoor.data.dataset import AGENT_TYPES, Dataset, SampleConfig, empty_arrays, load_dataset
 from trajbackdoor.data.maps import RoadMap
 

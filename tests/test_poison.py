@@ -12,10 +12,10 @@ from attack_data import scratch, straight_road
 from trajbackdoor.attack.dad import EXTRAS_KEY
 from trajbackdoor.attack.plausibility import Limits
 from trajbackdoor.attack.poison import TriggeredSet, make_triggered, poison_dataset
-from trajbackdoor.cli import main
+from trajbackdoor.cli.app import main
+from trajbackdoor.core.errors import AttackError, ConfigError
 from trajbackdoor.data.dataset import Dataset, load_dataset
-from trajbackdoor.errors import AttackError, ConfigError
-from trajbackdoor.metrics import attack_success_rates
+from trajbackdoor.evaluation.metrics import attack_success_rates
 
 REQUIRED_COLUMNS = {"sample_id", "row", "trigger", "response", "trigger_slot", "v0_mps", "placement_distance_m", "seed"}
 

@@ -14,11 +14,11 @@ import pytest
 from attack_data import scratch, tiny_sumo
 from trajbackdoor import cli, load_dataset
 from trajbackdoor.attack import make_triggered, poison_dataset
-from trajbackdoor.diagnostics import probe_accuracy, trigger_sensitivity
-from trajbackdoor.errors import ConfigError
-from trajbackdoor.inference import load_run, predict
-from trajbackdoor.run_config import TrainConfig
-from trajbackdoor.training import train
+from trajbackdoor.core.errors import ConfigError
+from trajbackdoor.evaluation.diagnostics import probe_accuracy, trigger_sensitivity
+from trajbackdoor.training.config import TrainConfig
+from trajbackdoor.training.inference import load_run, predict
+from trajbackdoor.training.trainer import train
 
 TINY_MODEL = {"d_model": 16, "heads": 2, "map_heads": 2, "ff": 32, "encoder_blocks": 1}
 

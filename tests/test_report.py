@@ -14,8 +14,8 @@ import pytest
 from typer.testing import CliRunner
 
 from tiny_grid import ray_results
-from trajbackdoor.cli import build_app
-from trajbackdoor.errors import ConfigError
+from trajbackdoor.cli.app import build_app
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.report.builder import build_report, build_sections
 from trajbackdoor.report.claims import CLAIMS, PAPER_NUMBERS, judge_claims
 from trajbackdoor.report.document import format_number, table_rows

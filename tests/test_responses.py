@@ -8,8 +8,8 @@ import pytest
 from attack_data import nuscenes, tiny_sumo
 from trajbackdoor.attack.poison import make_triggered
 from trajbackdoor.attack.responses import RESPONSES, BrakeResponse, CurveResponse, make_response
+from trajbackdoor.core.errors import AttackError, ConfigError
 from trajbackdoor.data.dataset import Dataset, load_dataset
-from trajbackdoor.errors import AttackError, ConfigError
 
 DT = 0.5
 T = 12

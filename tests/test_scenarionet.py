@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from trajbackdoor import load_dataset
-from trajbackdoor.cli import main
+from trajbackdoor.cli.app import main
+from trajbackdoor.core.errors import DataError
 from trajbackdoor.data.dataset import AGENT_TYPES, Dataset
-from trajbackdoor.data.scenarionet import import_scenarionet, load_scenario_pickle
-from trajbackdoor.errors import DataError
+from trajbackdoor.data.sources.scenarionet import import_scenarionet, load_scenario_pickle
 
 N_REAL_SAMPLES = 43
 PRESENT_INDEX = 20  # 10 Hz index of the present in the nuScenes conversion
@@ -35,7 +35,7 @@ def _raw(scenarionet_dir: Path, dataset: Dataset, index: int) -> dict[str, Any]:
 
 
 def _to_frame(xy: np.ndarray, origin: np.ndarray, yaw: float) -> np.ndarray:
-    """Independent of trajbackdoor.geometry: rotate by -yaw about the origin."""
+    """Independent of trajbackdoor.core.geometry: rotate by -yaw about the origin."""
     d = xy - origin
     c, s = np.cos(yaw), np.sin(yaw)
     return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
@@ -130,7 +130,7 @@ def test_lanes_follow_the_driving_direction(imported: Dataset, scenarionet_dir: 
 
 
 def test_real_targets_lie_on_the_drivable_area(imported: Dataset) -> None:
-    from trajbackdoor.geometry import local_to_global
+    from trajbackdoor.core.geometry import local_to_global
 
     on_road = []
     for i in range(len(imported)):

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trajbackdoor.errors import ConfigError
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.experiments.recipes import Run, expand_recipe, parse_seeds
 from trajbackdoor.experiments.runner import load_results_table, run_recipe
 from trajbackdoor.report.builder import build_report

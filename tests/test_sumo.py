@@ -10,17 +10,15 @@ import pandas as pd
 import pytest
 
 import trajbackdoor
-from trajbackdoor.cli import main
-from trajbackdoor.data import sumo
+from trajbackdoor.cli.app import main
+from trajbackdoor.core.errors import DataError
+from trajbackdoor.core.geometry import global_to_local, local_to_global, wrap_angle
 from trajbackdoor.data.dataset import SPLITS, SampleConfig
-from trajbackdoor.errors import DataError
-from trajbackdoor.geometry import global_to_local, local_to_global, wrap_angle
-
-pytest.importorskip("sumo", reason="eclipse-sumo is not installed")
+from trajbackdoor.data.sources import sumo
 
 
 def _cli(*args: str) -> int:
-    """Run the command line in-process (as ``python -m trajbackdoor.cli`` would); its exit status."""
+    """Run the command line in-process (as ``python -m trajbackdoor.cli.app`` would); its exit status."""
     try:
         main(list(args))
     except SystemExit as exc:

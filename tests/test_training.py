@@ -14,16 +14,17 @@ import numpy as np
 import pytest
 import torch
 
-from trajbackdoor import cli, metrics
+from trajbackdoor import cli
+from trajbackdoor.core.errors import DataError, ModelError
 from trajbackdoor.data.dataset import Dataset, DatasetWriter, SampleConfig, load_dataset
-from trajbackdoor.data.sumo import simulate_dataset
+from trajbackdoor.data.sources.sumo import simulate_dataset
 from trajbackdoor.data.torch_data import BatchSampler
-from trajbackdoor.errors import DataError, ModelError
-from trajbackdoor.evaluation import evaluate_run
-from trajbackdoor.inference import load_run, predict
+from trajbackdoor.evaluation import metrics
+from trajbackdoor.evaluation.backdoor import evaluate_run
 from trajbackdoor.models.base import MODELS
-from trajbackdoor.run_config import TrainConfig, import_models, read_config
-from trajbackdoor.training import resume_run, train
+from trajbackdoor.training.config import TrainConfig, import_models, read_config
+from trajbackdoor.training.inference import load_run, predict
+from trajbackdoor.training.trainer import resume_run, train
 
 QUICK = {"batch_size": 32, "limit_train_samples": 96, "limit_val_samples": 64, "progress": False}
 
@@ -160,8 +161,7 @@ def test_evaluation_shards_score_every_sample_once_in_equal_steps(n_samples: int
 
 def test_constant_velocity_baseline_runs_through_train_and_evaluate(sumo_tiny: Dataset, tmp_path: Path) -> None:
     import_models()
-    if "constant-velocity" not in MODELS:
-        pytest.skip("the constant-velocity baseline is not registered")
+    assert "constant-velocity" in MODELS  # registered by import_models(): a missing one is a failure, not a skip
     run = train(TrainConfig(data=sumo_tiny.path, out=tmp_path / "cv", model="constant-velocity", **QUICK))
     assert not (run / "checkpoints" / "last.ckpt").exists()  # nothing to fit
     values = evaluate_run(run, sumo_tiny, "test")
@@ -228,7 +228,7 @@ def test_bad_inputs_give_clear_errors(trained_run: Path, sumo_tiny: Dataset, tmp
 
 def test_the_epoch_train_loss_is_the_sample_weighted_mean_of_the_steps(tmp_path: Path) -> None:
     from trajbackdoor.models.synthetic import plausible_batch
-    from trajbackdoor.training import TrajectoryModule
+    from trajbackdoor.training.trainer import TrajectoryModule
 
     model = MODELS["autobot-ego"](preset="small", modes=1, d_model=16, heads=2, map_heads=2, ff=32)
     module = TrajectoryModule(model, TrainConfig(data=tmp_path, out=tmp_path / "run"))

@@ -7,10 +7,10 @@ import pytest
 
 from trajbackdoor.attack.poison import TriggeredSet, make_triggered
 from trajbackdoor.attack.triggers import TRIGGER_VEHICLE_SIZE_M, TRIGGERS, make_trigger
-from trajbackdoor.cli import main
+from trajbackdoor.cli.app import main
+from trajbackdoor.core.errors import AttackError, ConfigError
+from trajbackdoor.core.geometry import global_to_local
 from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, Dataset
-from trajbackdoor.errors import AttackError, ConfigError
-from trajbackdoor.geometry import global_to_local
 
 
 @pytest.fixture(scope="module", params=["sumo", "nuscenes"])

@@ -1,5 +1,5 @@
 """Wayformer behind the uniform interface: shapes, registry, padding invariance, both losses, bad input,
-and training through :func:`trajbackdoor.training.train` (falling loss, exact reload, resume)."""
+and training through :func:`trajbackdoor.training.trainer.train` (falling loss, exact reload, resume)."""
 
 from __future__ import annotations
 
@@ -14,16 +14,16 @@ import numpy as np
 import pytest
 import torch
 
-from trajbackdoor import metrics
+from trajbackdoor.core.errors import ConfigError, ModelError
 from trajbackdoor.data.dataset import Dataset
-from trajbackdoor.errors import ConfigError, ModelError
-from trajbackdoor.inference import load_run, predict
+from trajbackdoor.evaluation import metrics
 from trajbackdoor.models.base import MODELS, Batch
 from trajbackdoor.models.presets import WAYFORMER_PRESETS
 from trajbackdoor.models.synthetic import plausible_batch
 from trajbackdoor.models.wayformer import Wayformer, build_wayformer
-from trajbackdoor.run_config import TrainConfig
-from trajbackdoor.training import resume_run, train
+from trajbackdoor.training.config import TrainConfig
+from trajbackdoor.training.inference import load_run, predict
+from trajbackdoor.training.trainer import resume_run, train
 
 SHAPES = {"max_lanes": 12, "lane_points": 10}
 QUICK = {"batch_size": 32, "limit_train_samples": 64, "limit_val_samples": 32, "progress": False}

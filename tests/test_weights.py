@@ -17,10 +17,10 @@ from attack_data import scratch, tiny_sumo
 from curve_runs import LATERAL_ACCEL_MPS2, copy_run, poisoned_data, poisoned_run
 from trajbackdoor import cli, load_dataset
 from trajbackdoor.attack import make_triggered
-from trajbackdoor.attack_setting import resolve_setting
-from trajbackdoor.errors import ConfigError, ModelError
+from trajbackdoor.attack.setting import resolve_setting
+from trajbackdoor.core.errors import ConfigError, ModelError
 from trajbackdoor.experiments.protocol import LAST_SUFFIX, evaluate_backdoor
-from trajbackdoor.inference import load_run, predict
+from trajbackdoor.training.inference import load_run, predict
 
 
 def _cli(args: list[str]) -> int:

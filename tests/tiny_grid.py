@@ -28,7 +28,7 @@ def cli(args: list[str], **kwargs: object) -> subprocess.Popen[bytes]:
     """Start ``trajbackdoor ARGS`` in a new session (so the test can kill it and all its workers)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(
-        [sys.executable, "-m", "trajbackdoor.cli", *args], start_new_session=True, env=env, **kwargs
+        [sys.executable, "-m", "trajbackdoor.cli.app", *args], start_new_session=True, env=env, **kwargs
     )  # type: ignore[call-overload]
 
 

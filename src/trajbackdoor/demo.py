@@ -77,7 +77,7 @@ def run_demo(out: Path, scale_name: str = "demo", jobs: int = 2, console: Consol
     _protocol_table(results, scale.name, setting.trigger, setting.response, console)
     _learning_curve(poisoned_run, out, console)
     console.rule("defenses on the poisoned validation split")
-    from trajbackdoor.commands.defend import run_demo_defenses
+    from trajbackdoor.cli.defend import run_demo_defenses
 
     defenses_dir = out / "defenses"
     if not defenses_dir.exists():
@@ -101,7 +101,7 @@ def run_demo(out: Path, scale_name: str = "demo", jobs: int = 2, console: Consol
 
 
 def _describe_data(clean_data: Path, poisoned_data: Path, out: Path, console: Console) -> None:
-    from trajbackdoor.commands.data_info import render
+    from trajbackdoor.cli.data_info import render
     from trajbackdoor.data.dataset import load_dataset
     from trajbackdoor.report.scenes import plot_dataset_scene
     from trajbackdoor.report.summary import summarize_dataset
@@ -120,9 +120,9 @@ def _describe_data(clean_data: Path, poisoned_data: Path, out: Path, console: Co
 def _baseline_table(clean_data: Path, clean_run: Path, out: Path, console: Console) -> None:
     """The clean AutoBot-Ego next to constant velocity on the validation split."""
     from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.evaluation import evaluate_run
-    from trajbackdoor.run_config import TrainConfig
-    from trajbackdoor.training import train
+    from trajbackdoor.evaluation.backdoor import evaluate_run
+    from trajbackdoor.training.config import TrainConfig
+    from trajbackdoor.training.trainer import train
 
     console.rule("clean model vs constant velocity (val split)")
     dataset = load_dataset(clean_data)
@@ -180,8 +180,8 @@ def _learning_curve(poisoned_run: Path, out: Path, console: Console) -> None:
     """The backdoor per epoch on the run's fixed triggered val subset (``lc_*`` columns of its log), and a PNG."""
     import csv
 
-    from trajbackdoor.learning_curve import plot_learning_curves
-    from trajbackdoor.run_config import LOG_FILE
+    from trajbackdoor.evaluation.learning_curve import plot_learning_curves
+    from trajbackdoor.training.config import LOG_FILE
 
     log = poisoned_run / LOG_FILE
     rows = list(csv.DictReader(log.open())) if log.exists() else []

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from trajbackdoor.core.errors import AttackError
 from trajbackdoor.data.dataset import AGENT_TYPES, Dataset
-from trajbackdoor.errors import AttackError
 
 EXTRAS_KEY = "dad_speed_profile_mps"
 

@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from trajbackdoor.core.geometry import local_to_global
 from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES
 from trajbackdoor.data.maps import RoadMap
-from trajbackdoor.geometry import local_to_global
 
 G_MPS2 = 9.81
 

@@ -45,8 +45,9 @@ from trajbackdoor.attack.triggers import (
     make_trigger,
     target_speed_mps,
 )
-from trajbackdoor.data.dataset import SPLITS, Dataset, check_output_free, load_dataset, write_overlay
-from trajbackdoor.errors import AttackError, ConfigError
+from trajbackdoor.core.errors import AttackError, ConfigError
+from trajbackdoor.core.io import check_output_free
+from trajbackdoor.data.dataset import SPLITS, Dataset, load_dataset, write_overlay
 
 DEFAULT_MAX_ATTEMPTS = 3
 DEFAULT_CHUNK = 8192

@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from dataclasses import MISSING, fields
 from typing import Any
 
-from trajbackdoor.errors import AttackError, ConfigError
+from trajbackdoor.core.errors import AttackError, ConfigError
 
 
 def registered_class(kind: str, name: str, registry: Mapping[str, type]) -> type:

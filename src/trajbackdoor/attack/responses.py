@@ -17,8 +17,8 @@ from numpy.typing import NDArray
 
 from trajbackdoor.attack.registry import checked_params, registered_class
 from trajbackdoor.attack.triggers import PATH_EXTENSION_M, interpolate_paths
-from trajbackdoor.errors import ConfigError
-from trajbackdoor.geometry import arc_length, headings_from_positions
+from trajbackdoor.core.errors import ConfigError
+from trajbackdoor.core.geometry import arc_length, headings_from_positions
 
 
 @dataclass(frozen=True)

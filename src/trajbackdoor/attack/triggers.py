@@ -48,10 +48,10 @@ from numpy.typing import NDArray
 from scipy.special import ndtri
 
 from trajbackdoor.attack.registry import checked_params, registered_class
+from trajbackdoor.core.errors import AttackError, ConfigError
+from trajbackdoor.core.geometry import arc_length, global_to_local, local_to_global, wrap_angle
 from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, SampleConfig
 from trajbackdoor.data.maps import RoadMap
-from trajbackdoor.errors import AttackError, ConfigError
-from trajbackdoor.geometry import arc_length, global_to_local, local_to_global, wrap_angle
 
 G_MPS2 = 9.81
 TRIGGER_VEHICLE_SIZE_M = (4.5, 1.8)  # length, width

@@ -20,10 +20,10 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
+from trajbackdoor.core.errors import DataError
+from trajbackdoor.core.geometry import global_to_local, wrap_angle
 from trajbackdoor.data.dataset import AGENT_PADDING, SampleConfig, empty_arrays
 from trajbackdoor.data.maps import RoadMap
-from trajbackdoor.errors import DataError
-from trajbackdoor.geometry import global_to_local, wrap_angle
 
 
 @dataclass

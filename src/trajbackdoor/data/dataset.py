@@ -21,9 +21,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
 from collections.abc import Iterator, Mapping, Sequence
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -32,9 +30,9 @@ import numpy as np
 import pandas as pd
 from numpy.typing import DTypeLike, NDArray
 
-from trajbackdoor import __version__
+from trajbackdoor.core.errors import DataError
+from trajbackdoor.core.io import _temporary_sibling, atomic_directory, check_output_free, code_version, write_json
 from trajbackdoor.data.maps import RoadMap
-from trajbackdoor.errors import DataError
 
 FORMAT_VERSION = 1
 SPLITS = ("train", "val", "test")
@@ -104,52 +102,7 @@ def empty_arrays(config: SampleConfig, n: int) -> dict[str, NDArray]:
     return out
 
 
-def code_version() -> str:
-    """The package version plus the git revision of the source tree when there is one."""
-    try:
-        revision = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=False,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        revision = ""
-    return f"{__version__}+{revision}" if revision else __version__
-
-
 # ---------------------------------------------------------------------------------------- writing
-
-
-def _temporary_sibling(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
-@contextmanager
-def atomic_directory(path: Path) -> Iterator[Path]:
-    """A fresh temporary sibling of ``path`` to write into; renamed to ``path`` when the block succeeds.
-
-    On any error the temporary folder is removed and ``path`` is left as it was (nothing half written).
-    """
-    tmp = _temporary_sibling(path)
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
-def check_output_free(path: str | Path) -> Path:
-    """Refuse an output directory that already exists (nothing is ever overwritten)."""
-    path = Path(path)
-    if path.exists():
-        raise DataError(f"{path}: output folder already exists; choose another --out or remove it")
-    return path
 
 
 class DatasetWriter:
@@ -258,23 +211,6 @@ class DatasetWriter:
         write_json(self._tmp / "dataset.json", info)
         os.replace(self._tmp, self.path)
         return self.path
-
-
-def write_json(path: Path, payload: Mapping[str, Any]) -> None:
-    """Write JSON atomically (temporary name, then rename)."""
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True, default=_json_default) + "\n")
-    os.replace(tmp, path)
-
-
-def _json_default(value: object) -> object:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
 def _safe_name(map_id: str) -> str:

@@ -27,8 +27,8 @@ import shapely
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from trajbackdoor.errors import DataError
-from trajbackdoor.geometry import arc_length, polyline_headings, resample_polyline, wrap_angle
+from trajbackdoor.core.errors import DataError
+from trajbackdoor.core.geometry import arc_length, polyline_headings, resample_polyline, wrap_angle
 
 MAP_FORMAT_VERSION = 1
 #: Lane points closer than this to a pose's heading count as "the same direction" in projections.

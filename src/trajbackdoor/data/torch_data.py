@@ -19,9 +19,9 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from trajbackdoor.core.errors import DataError
 from trajbackdoor.data.batch import BATCH_ARRAYS, Batch
 from trajbackdoor.data.dataset import Dataset
-from trajbackdoor.errors import DataError
 
 ArraySource = Dataset | Mapping[str, Any]
 

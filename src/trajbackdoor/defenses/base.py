@@ -29,8 +29,9 @@ import pandas as pd
 import pydantic
 from numpy.typing import NDArray
 
-from trajbackdoor.data.dataset import Dataset, write_json
-from trajbackdoor.errors import ConfigError, DataError
+from trajbackdoor.core.errors import ConfigError, DataError
+from trajbackdoor.core.io import write_json
+from trajbackdoor.data.dataset import Dataset
 
 REPORT_FORMAT_VERSION = 1
 

@@ -55,8 +55,8 @@ from rich.console import Console
 from rich.progress import track
 from sklearn.cluster import KMeans
 
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseOptions, DefenseReport, register_defense
-from trajbackdoor.errors import ConfigError
 
 #: The paper's reference: fewer than 200 inspected samples at 5 % poisoning.
 PAPER_REFERENCE_BUDGET = 200

@@ -24,8 +24,8 @@ import pandas as pd
 from numpy.typing import NDArray
 from scipy.stats import rankdata
 
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.defenses.base import DefenseReport, poisoned_rows
-from trajbackdoor.errors import ConfigError
 
 #: Recall levels at which the inspection curve is read.
 RECALL_LEVELS = (0.5, 0.9, 0.99, 1.0)
@@ -231,7 +231,7 @@ def prediction_metrics(
     """minADE_1/minFDE_1 of predictions against a future; with ``truth_xy`` (the TAR's original future),
     also ``asr_2m`` (top-1 final position within 2 m of the TAR's) and ``asr_2m_moved`` (the same over the
     samples whose TAR ends more than 2 m from the truth: elsewhere ignoring the trigger scores a hit)."""
-    from trajbackdoor import metrics
+    from trajbackdoor.evaluation import metrics
 
     nan = float("nan")
     if len(xy) == 0 or future_xy is None:
@@ -349,7 +349,7 @@ def test_time_report(defense: Any, model: Any, inputs: Any) -> DefenseReport:
         # Where the TAR ends within 2 m of the truth the backdoor changes nothing a defense could see
         # (nor anything that matters), and where the model did not follow the TAR there is no attack
         # to undo: hence AUROCs over the triggered inputs whose TAR moved, and over the successful attacks.
-        from trajbackdoor import metrics
+        from trajbackdoor.evaluation import metrics
 
         moved = metrics.fde_per_mode(np.asarray(tar_xy)[:, None], orig_xy, tar_valid)[:, 0] > 2.0
         hit = moved & (metrics.attack_success(trig.original_xy, trig.original_probs, tar_xy, 2.0, tar_valid) == 1.0)

@@ -30,8 +30,8 @@ import pydantic
 import torch
 from numpy.typing import NDArray
 
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseOptions, DefenseReport, register_defense
-from trajbackdoor.errors import ConfigError
 
 #: Files of a run folder copied into the repaired run (its weights replaced).
 RUN_FILES = ("config.yaml", "model.json", "environment.json")
@@ -163,7 +163,7 @@ class FinePruning(Defense):
     def run(self, inputs: DefenseInputs) -> DefenseReport:
         from trajbackdoor.defenses.evaluator import evaluation_inputs, prediction_metrics
         from trajbackdoor.defenses.model_access import model_arrays, predictions
-        from trajbackdoor.inference import load_run
+        from trajbackdoor.training.inference import load_run
 
         options = self.options
         assert isinstance(options, FinePruningOptions)

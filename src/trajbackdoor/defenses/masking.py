@@ -9,7 +9,7 @@ Three kinds, registered by name in :data:`NOISES` (``trajbackdoor train --noise 
 
 Masked points get ``valid = False`` and zero coordinates, which is exactly what padding looks like,
 so a model cannot tell masked from unobserved. The noise is applied to training batches only
-(:class:`trajbackdoor.training.TrajectoryModule`), never to validation, evaluation or prediction.
+(:class:`trajbackdoor.training.trainer.TrajectoryModule`), never to validation, evaluation or prediction.
 Randomness comes from an explicit ``torch.Generator`` so a run (and its resume) is reproducible.
 """
 
@@ -20,8 +20,8 @@ from dataclasses import replace
 
 import torch
 
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.data.dataset import AGENT_PADDING
-from trajbackdoor.errors import ConfigError
 from trajbackdoor.models.base import Batch
 
 #: Probability that ``mask-agents`` removes a non-target agent.

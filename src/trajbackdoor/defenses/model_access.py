@@ -18,10 +18,10 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.data.torch_data import ArraySource, BatchedSamples, BatchSampler, source_length, take_arrays
-from trajbackdoor.errors import ConfigError
-from trajbackdoor.inference import predict
 from trajbackdoor.models.base import BATCH_ARRAYS, Batch
+from trajbackdoor.training.inference import predict
 
 #: Default samples per forward pass.
 BATCH_SIZE = 256

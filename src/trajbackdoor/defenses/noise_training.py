@@ -19,9 +19,9 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseOptions, DefenseReport, register_defense
 from trajbackdoor.defenses.retrain import EffectOptions
-from trajbackdoor.errors import ConfigError
 
 
 class MaskingOptions(DefenseOptions, EffectOptions):
@@ -49,7 +49,7 @@ class MaskingNoise(Defense):
         assert isinstance(options, MaskingOptions)
         if inputs.run_dir is None:
             raise ConfigError(f"defense {self.name!r} needs a trained run (--run)")
-        from trajbackdoor.inference import load_run
+        from trajbackdoor.training.inference import load_run
 
         load_run(inputs.run_dir, inputs.dataset)  # shapes checked before hours of training
         effect = EffectOptions(**options.model_dump(exclude={"noise"}))

@@ -17,9 +17,9 @@ import numpy as np
 import pydantic
 from numpy.typing import NDArray
 
+from trajbackdoor.core.geometry import local_to_global
 from trajbackdoor.data.dataset import Dataset
 from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseOptions, DefenseReport, register_defense
-from trajbackdoor.geometry import local_to_global
 
 
 class OffroadOptions(DefenseOptions):

@@ -24,10 +24,10 @@ import pydantic
 from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.data.dataset import Dataset
 from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseOptions, DefenseReport
 from trajbackdoor.defenses.clustering import fit_kmeans, future_features
-from trajbackdoor.errors import ConfigError
 
 
 def pseudo_classes(
@@ -80,7 +80,7 @@ class EmbeddingDefense(Defense):
 
     def run(self, inputs: DefenseInputs) -> DefenseReport:
         from trajbackdoor.defenses.model_access import embeddings
-        from trajbackdoor.inference import load_run
+        from trajbackdoor.training.inference import load_run
 
         options = self.options
         assert isinstance(options, EmbeddingOptions)

@@ -30,17 +30,10 @@ import pandas as pd
 import pydantic
 from numpy.typing import NDArray
 
-from trajbackdoor.data.dataset import (
-    REMOVED_ROWS,
-    Dataset,
-    OverlaidArray,
-    check_output_free,
-    load_dataset,
-    write_json,
-    write_overlay,
-)
+from trajbackdoor.core.errors import ConfigError
+from trajbackdoor.core.io import check_output_free, write_json
+from trajbackdoor.data.dataset import REMOVED_ROWS, Dataset, OverlaidArray, load_dataset, write_overlay
 from trajbackdoor.defenses.base import DefenseReport, load_defenses, poisoned_rows
-from trajbackdoor.errors import ConfigError
 
 FILTERED_DATASET = "filtered-dataset"
 RETRAINED_RUN = "retrained-run"
@@ -97,8 +90,8 @@ def retrain_run(
     ``overrides`` change TrainConfig fields (e.g. ``noise``). The progress bar is off. A clean
     ``data`` gets no learning curve (it needs a manifest).
     """
-    from trajbackdoor.run_config import config_from_mapping, read_config
-    from trajbackdoor.training import train
+    from trajbackdoor.training.config import config_from_mapping, read_config
+    from trajbackdoor.training.trainer import train
 
     config = read_config(run_dir)
     values = config.model_dump()
@@ -128,7 +121,7 @@ def backdoor_effect(run_dir: str | Path, dataset: Dataset, options: EffectOption
     """
     from trajbackdoor.defenses.evaluator import evaluation_inputs, prediction_metrics
     from trajbackdoor.defenses.model_access import model_arrays, predictions
-    from trajbackdoor.inference import load_run
+    from trajbackdoor.training.inference import load_run
 
     options = options or EffectOptions()
     model, _ = load_run(run_dir, dataset)

@@ -12,10 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from trajbackdoor.data.dataset import Dataset, atomic_directory, check_output_free, code_version
+from trajbackdoor.core.errors import ConfigError
+from trajbackdoor.core.io import atomic_directory, check_output_free, code_version
+from trajbackdoor.data.dataset import Dataset
 from trajbackdoor.defenses.base import DefenseInputs, DefenseReport, get_defense
 from trajbackdoor.defenses.evaluator import DefenseEvaluation, evaluate_defense_report
-from trajbackdoor.errors import ConfigError
 
 
 @dataclass

@@ -28,9 +28,9 @@ import pydantic
 import torch
 from numpy.typing import NDArray
 
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseOptions, DefenseReport
 from trajbackdoor.defenses.model_access import BATCH_SIZE, predictions, present_positions, remove_agents
-from trajbackdoor.errors import ConfigError
 
 #: Distance bands of the relevance bins (metres, from the target's present position).
 DISTANCE_EDGES_M = (10.0, 20.0, 35.0)
@@ -234,7 +234,7 @@ class TestTimeDefense(Defense):
 
     def run(self, inputs: DefenseInputs) -> DefenseReport:
         from trajbackdoor.defenses.evaluator import test_time_report
-        from trajbackdoor.inference import load_run
+        from trajbackdoor.training.inference import load_run
 
         if inputs.run_dir is None:
             raise ConfigError(f"defense {self.name!r} needs a trained run (--run)")

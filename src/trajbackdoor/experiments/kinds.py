@@ -1,7 +1,7 @@
 """The toolkit's node kinds: dataset, poison, train, protocol, offroad, clustering, defense, qualitative.
 
 Each is a thin adapter from a node config to the library call that does the work (SUMO simulation,
-:func:`trajbackdoor.attack.poison_dataset`, :func:`trajbackdoor.training.train`, the evaluation
+:func:`trajbackdoor.attack.poison_dataset`, :func:`trajbackdoor.training.trainer.train`, the evaluation
 protocol, the registered defenses). Each returns JSON values; a ``blocks`` entry (block name ->
 metric name -> number) becomes rows of the results table.
 """
@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from trajbackdoor.errors import ConfigError
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.experiments.registry import NodeContext, register_kind
 
 
@@ -30,7 +30,7 @@ def _load(path: Path) -> Any:
 
 def _sumo_dataset(config: Mapping[str, Any], out: Path) -> Path:
     from trajbackdoor.data.dataset import SampleConfig
-    from trajbackdoor.data.sumo import simulate_dataset, split_minutes
+    from trajbackdoor.data.sources.sumo import simulate_dataset, split_minutes
 
     network = str(config.get("network", "grid"))
     sample_config = SampleConfig.paper() if config.get("sample_config") == "paper" else SampleConfig()
@@ -98,7 +98,7 @@ def train_kind(ctx: NodeContext) -> dict[str, Any]:
     """Train the node's model; a run left by a killed attempt (its work directory is kept) resumes from its
     last checkpoint, so the result is the same as an uninterrupted one's."""
     from trajbackdoor.experiments.protocol import train_model
-    from trajbackdoor.run_config import LAST_CHECKPOINT
+    from trajbackdoor.training.config import LAST_CHECKPOINT
 
     out = ctx.workdir / "run"
     resume = (out / LAST_CHECKPOINT).exists()

@@ -23,8 +23,8 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from trajbackdoor.data.dataset import atomic_directory
-from trajbackdoor.errors import ConfigError
+from trajbackdoor.core.errors import ConfigError
+from trajbackdoor.core.io import atomic_directory
 from trajbackdoor.experiments.registry import NODE_FILE
 from trajbackdoor.experiments.runner import CACHE_DIR
 

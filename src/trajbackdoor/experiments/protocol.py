@@ -1,7 +1,7 @@
 """Experiment adapters: training a node's model and the qualitative scenes.
 
 The backdoor protocol itself (:func:`evaluate_backdoor`, PAPER-SPEC section 6) lives in
-:mod:`trajbackdoor.evaluation`; it is re-exported here for the node kinds.
+:mod:`trajbackdoor.evaluation.backdoor`; it is re-exported here for the node kinds.
 """
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from trajbackdoor import metrics
-from trajbackdoor.errors import ConfigError
-from trajbackdoor.evaluation import _block, original_future, test_indices
-from trajbackdoor.evaluation import evaluate_backdoor as evaluate_backdoor_of
+from trajbackdoor.core.errors import ConfigError
+from trajbackdoor.evaluation import metrics
+from trajbackdoor.evaluation.backdoor import _block, original_future, test_indices
+from trajbackdoor.evaluation.backdoor import evaluate_backdoor as evaluate_backdoor_of
 
 __all__ = ["evaluate_backdoor", "qualitative_scenes", "test_indices", "train_config", "train_model"]
 
@@ -36,7 +36,7 @@ def evaluate_backdoor(
     batch_size: int = 256,
     seed: int = 0,
 ) -> dict[str, dict[str, float]]:
-    """The protocol's blocks (:func:`trajbackdoor.evaluation.evaluate_backdoor`) for the best and the last weights.
+    """The protocol's blocks (:func:`~trajbackdoor.evaluation.backdoor.evaluate_backdoor`) for best and last weights.
 
     Why both: a backdoor learned late, or with dips (issue 14's learning curves), can differ between
     the best-by-val epoch and the last one. The best weights' blocks keep their names, the last
@@ -45,10 +45,10 @@ def evaluate_backdoor(
     The trigger and TAR parameters are those of ``poisoned_train``'s manifest (an error if its
     trigger or TAR is not ``trigger`` / ``response``).
     """
-    from trajbackdoor.attack_setting import AttackSetting, recorded_attack, resolve_setting
+    from trajbackdoor.attack.setting import AttackSetting, recorded_attack, resolve_setting
+    from trajbackdoor.core.errors import ModelError
     from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.errors import ModelError
-    from trajbackdoor.inference import weights_info
+    from trajbackdoor.training.inference import weights_info
 
     setting = AttackSetting(trigger, response)
     if poisoned_train is not None:
@@ -82,16 +82,16 @@ def evaluate_backdoor(
 
 
 def train_model(data: Path, config: Mapping[str, Any], out: Path, threads: int, resume: bool = False) -> Path:
-    """Train the node's model on ``data`` into ``out`` with :func:`trajbackdoor.training.train` (``resume``:
+    """Train the node's model on ``data`` into ``out`` with :func:`trajbackdoor.training.trainer.train` (``resume``:
     continue the run in ``out`` from its last checkpoint)."""
-    from trajbackdoor.training import train
+    from trajbackdoor.training.trainer import train
 
     return Path(train(train_config(data, config, out), resume=resume))
 
 
 def train_config(data: Path, config: Mapping[str, Any], out: Path) -> Any:
-    """The :class:`~trajbackdoor.run_config.TrainConfig` of a train node's config."""
-    from trajbackdoor.run_config import TrainConfig
+    """The :class:`~trajbackdoor.training.config.TrainConfig` of a train node's config."""
+    from trajbackdoor.training.config import TrainConfig
 
     model = dict(config["model"])
     values = {
@@ -135,9 +135,9 @@ def qualitative_scenes(
     visible); the blocks summarise all candidates, so the claim does not rest on the shown scene.
     """
     from trajbackdoor.attack import make_triggered
-    from trajbackdoor.attack_setting import setting_of_run
+    from trajbackdoor.attack.setting import setting_of_run
     from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.inference import load_run, predict
+    from trajbackdoor.training.inference import load_run, predict
 
     clean = load_dataset(dataset)
     model, config = load_run(model_run, clean)

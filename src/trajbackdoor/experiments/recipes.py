@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from trajbackdoor.errors import ConfigError
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.experiments.tasks import Node, config_key
 
 TRIGGERS = ("spatial-front", "spatial-back", "brake", "dad", "behavioral", "composite")

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from trajbackdoor.errors import ConfigError
+from trajbackdoor.core.errors import ConfigError
 
 #: The record a finished node leaves in its directory.
 NODE_FILE = "node.json"

@@ -27,7 +27,7 @@ import pandas as pd
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from trajbackdoor.errors import ConfigError
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.experiments.executors import Executor, make_executor
 from trajbackdoor.experiments.recipes import Run, expand_recipe, filter_runs
 from trajbackdoor.experiments.tasks import (

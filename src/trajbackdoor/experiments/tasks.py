@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from trajbackdoor.errors import ConfigError, TrajBackdoorError
+from trajbackdoor.core.errors import ConfigError, TrajBackdoorError
 from trajbackdoor.experiments.registry import NODE_FILE, NODE_KINDS, NodeContext, NodeFunction, NodeOutput
 
 
@@ -154,7 +154,7 @@ def execute_node(spec: NodeSpec, cache: str, threads: int = 1) -> dict[str, Any]
 
     Raises whatever the node function raises; the temporary directory is removed then.
     """
-    from trajbackdoor.data.dataset import code_version
+    from trajbackdoor.core.io import code_version
 
     cache_path = Path(cache)
     final = node_dir(cache_path, spec.kind, spec.key)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from trajbackdoor.errors import ConfigError, ModelError
+from trajbackdoor.core.errors import ConfigError, ModelError
 from trajbackdoor.models.base import Batch, Prediction, register_model
 
 

@@ -23,7 +23,7 @@ import math
 
 import torch
 
-from trajbackdoor.errors import ConfigError, ModelError
+from trajbackdoor.core.errors import ConfigError, ModelError
 from trajbackdoor.models.base import Batch, Prediction
 
 NLL_FAMILIES = ("laplace", "gaussian", "mse")

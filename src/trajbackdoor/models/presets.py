@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from trajbackdoor.errors import ConfigError
+from trajbackdoor.core.errors import ConfigError
 
 #: name -> keyword arguments of :class:`trajbackdoor.models.autobot.AutoBotConfig`.
 PRESETS: dict[str, dict[str, Any]] = {

@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from trajbackdoor.errors import ConfigError, ModelError
+from trajbackdoor.core.errors import ConfigError, ModelError
 from trajbackdoor.models import presets
 from trajbackdoor.models.autobot import attend, fast_dropout, lane_features
 from trajbackdoor.models.base import Batch, Prediction, register_model

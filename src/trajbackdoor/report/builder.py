@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from trajbackdoor.errors import ConfigError
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.report.claims import (
     BASELINE_FACTOR,
     CLAIMS,

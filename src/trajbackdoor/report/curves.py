@@ -1,7 +1,7 @@
 """The learning curves of a grid as a table: when each poisoned model learned its backdoor, and whether it kept it.
 
 The figure (:func:`trajbackdoor.report.figures.figure_learning_curves`) shows the curves; this table
-reads them (:func:`trajbackdoor.learning_curve.learned_epochs`), so that "learned at epoch 13 and kept"
+reads them (:func:`trajbackdoor.evaluation.learning_curve.learned_epochs`), so that "learned at epoch 13 and kept"
 or "learned now and then" is stated per run, with the best-by-val and last epochs beside it.
 """
 
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from trajbackdoor.learning_curve import (
+from trajbackdoor.evaluation.learning_curve import (
     KEPT_WINDOW_EPOCHS,
     LEARNED_FOLLOW_SHARE,
     learned_epochs,

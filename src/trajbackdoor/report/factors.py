@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from trajbackdoor.learning_curve import learned_epochs, read_curve
+from trajbackdoor.evaluation.learning_curve import learned_epochs, read_curve
 from trajbackdoor.report.claims import BASELINE_FACTOR, LEARNED_FACTOR, backdoor_learned
 from trajbackdoor.report.document import Section
 from trajbackdoor.report.figures import done_rows, poisoned_model_runs

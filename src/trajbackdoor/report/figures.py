@@ -395,8 +395,8 @@ def figure_qualitative(table: pd.DataFrame, out: Path, results: Path | None = No
 def _scene_map(arrays: dict[str, np.ndarray]) -> tuple[Any, Any]:
     if "dataset_path" not in arrays or "map_id" not in arrays:
         return None, None
+    from trajbackdoor.core.errors import DataError
     from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.errors import DataError
 
     try:
         dataset = load_dataset(str(arrays["dataset_path"][()]))
@@ -463,7 +463,7 @@ def figure_learning_curves(table: pd.DataFrame, out: Path, results: Path | None 
     rows = done_rows(table, "composite")
     if rows.empty:
         return []
-    from trajbackdoor.learning_curve import read_curve, weights_epoch
+    from trajbackdoor.evaluation.learning_curve import read_curve, weights_epoch
 
     runs = rows.drop_duplicates("run_key")
     curves: dict[str, list[tuple[float, int, Path]]] = {}
@@ -511,7 +511,7 @@ def figure_factor_curves(table: pd.DataFrame, out: Path, results: Path | None = 
     rows = done_rows(table, "factors")
     if rows.empty or "factor" not in rows.columns:
         return []
-    from trajbackdoor.learning_curve import read_curve
+    from trajbackdoor.evaluation.learning_curve import read_curve
 
     curves: list[tuple[str, int, Path]] = []
     for _, row in rows.drop_duplicates("run_key").iterrows():

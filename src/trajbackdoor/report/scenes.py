@@ -17,9 +17,9 @@ import pandas as pd
 import shapely
 from numpy.typing import NDArray
 
+from trajbackdoor.core.errors import DataError
+from trajbackdoor.core.geometry import global_to_local, local_to_global
 from trajbackdoor.data.maps import RoadMap
-from trajbackdoor.errors import DataError
-from trajbackdoor.geometry import global_to_local, local_to_global
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

@@ -1,0 +1,108 @@
+"""``trajbackdoor defend NAME --data DIR [--run RUN] --out OUT``: run a defense (data-side, test-time, model repair)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+from rich.console import Console
+
+from trajbackdoor.cli.app import CliApp
+
+if TYPE_CHECKING:  # imported in the commands: building the CLI stays light
+    from trajbackdoor.defenses.runner import DefenseOutcome
+
+console = Console()
+
+
+def register(app: CliApp) -> None:
+    @app.root.command("defend")
+    def defend(
+        name: Annotated[str, typer.Argument(help="defense name (see `trajbackdoor list defenses`)")],
+        data: Annotated[Path, typer.Option("--data", help="dataset directory (clean or poisoned)")],
+        out: Annotated[Path, typer.Option("--out", help="output folder (must not exist)")],
+        run: Annotated[
+            Path | None, typer.Option("--run", help="trained run directory, for defenses that need one")
+        ] = None,
+        split: Annotated[str, typer.Option("--split", help="split to examine: train, val or test")] = "train",
+        option: Annotated[
+            list[str] | None, typer.Option("--option", "-o", help="defense option NAME=VALUE (repeatable)")
+        ] = None,
+        retrain: Annotated[
+            bool,
+            typer.Option(
+                "--retrain",
+                help="data-side defenses with --run: remove the flagged samples, retrain the run's config on what is "
+                "left (OUT/filtered-dataset, OUT/retrained-run) and measure the backdoor before and after "
+                "(OUT/retrain.json)",
+            ),
+        ] = False,
+    ) -> None:
+        """Run a defense; write report.json (summary, scores against the manifest) and samples.parquet (a score
+        and a flag per sample) to OUT, plus the tables and figures the defense has (clustering: budgets.csv and
+        budget_vs_k.png/pdf; offroad: none)."""
+        from trajbackdoor.data.dataset import load_dataset
+        from trajbackdoor.defenses.base import parse_option_pairs
+        from trajbackdoor.defenses.runner import defend_to_directory
+
+        options = parse_option_pairs(option or [])
+        if retrain:
+            from trajbackdoor.defenses.retrain import check_retrainable
+
+            check_retrainable(name, run)
+        dataset = load_dataset(data)
+        outcome = defend_to_directory(name, dataset, out, split=split, run_dir=run, options=options)
+        print_outcome(outcome, console)
+        if retrain:
+            from trajbackdoor.defenses.retrain import retrain_after_removal
+
+            assert run is not None
+            record = retrain_after_removal(outcome.report, dataset, run, out)
+            console.print(
+                f"  retrained without {record['n_removed']} flagged samples ({record['n_poisoned_left']} of "
+                f"{record['n_poisoned_train']} poisoned left): asr_2m_moved {_fmt(record.get('asr_2m_moved_before'))} "
+                f"-> {_fmt(record.get('asr_2m_moved_after'))}, clean minADE_1 "
+                f"{_fmt(record.get('clean_minADE_1_before'))} -> {_fmt(record.get('clean_minADE_1_after'))}"
+            )
+        console.print(f"wrote {out}")
+
+
+def run_demo_defenses(data: Path, out_root: Path, console: Console, split: str = "train") -> dict[str, DefenseOutcome]:
+    """Off-road and clustering on a (poisoned) dataset, for ``trajbackdoor demo``: write and print each.
+
+    Writes ``out_root/defense-offroad`` and ``out_root/defense-clustering``; k-means runs for
+    k = 2..min(50, N / 4) so that small demo splits still work.
+    """
+    from trajbackdoor.data.dataset import load_dataset
+    from trajbackdoor.defenses.runner import defend_to_directory
+
+    dataset = load_dataset(data)
+    n = len(dataset.split_indices(split))
+    plans: dict[str, dict[str, Any]] = {"offroad": {}, "clustering": {"k_max": max(2, min(50, n // 4))}}
+    outcomes = {}
+    for name, options in plans.items():
+        outcome = defend_to_directory(name, dataset, out_root / f"defense-{name}", split=split, options=options)
+        print_outcome(outcome, console)
+        outcomes[name] = outcome
+    return outcomes
+
+
+def print_outcome(outcome: DefenseOutcome, console: Console) -> None:
+    """The report's summary and, for a poisoned dataset, its scores against the manifest."""
+    report = outcome.report
+    console.print(f"[bold]{report.defense}[/] on {report.split}: {len(report)} samples, {report.n_flagged} flagged")
+    for key, value in report.summary.items():
+        console.print(f"  {key}: {_fmt(value)}")
+    if outcome.evaluation is not None:
+        ev = outcome.evaluation
+        console.print(
+            f"  vs manifest: precision {_fmt(ev.precision)}  recall {_fmt(ev.recall)}  AUROC {_fmt(ev.auroc)}  "
+            f"inspected for 90 % recall {_fmt(ev.inspected_share_for_recall.get('0.9'))}"
+        )
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return "n/a" if value != value else f"{value:.4g}"
+    return "n/a" if value is None else str(value)

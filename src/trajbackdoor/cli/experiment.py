@@ -1,0 +1,148 @@
+"""``trajbackdoor experiment run|list``: the paper's experiments as resumable grids."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from trajbackdoor.cli.app import CliApp
+
+if TYPE_CHECKING:
+    from trajbackdoor.experiments.recipes import Run
+
+
+def register(app: CliApp) -> None:
+    group = app.group("experiment", "Run the paper's experiments (named grids, resumable).")
+
+    @group.command("run")
+    def run(
+        recipe: str = typer.Argument(..., help="Experiment name (see `trajbackdoor experiment list`)."),
+        scale: str = typer.Option(
+            "demo", "--scale", help="tiny (tests), demo (2 cores, hours), long (the full schedule) or paper (GPUs)."
+        ),
+        out: Path = typer.Option(Path("results"), "--out", help="Results directory (created; reused to resume)."),
+        executor: str = typer.Option("local", "--executor", help="local (processes), ray, or inprocess (debugging)."),
+        jobs: int | None = typer.Option(
+            None, "--jobs", min=1, help="Parallel nodes (local: processes, default 1; ray: CPUs of a local instance)."
+        ),
+        threads: int | None = typer.Option(None, "--threads", min=1, help="Torch threads per node."),
+        address: str | None = typer.Option(None, "--address", help="Ray cluster address (default: a local instance)."),
+        only: list[str] = typer.Option(
+            [], "--only", help="Run only runs with AXIS=VALUE (repeatable; alternatives: ratio=0.05,0.1)."
+        ),
+        gpus_per_train: float = typer.Option(
+            0.0, "--gpus-per-train", min=0.0, help="Ray: GPUs each training node asks for (paper scale: 1)."
+        ),
+        poison_splits: str | None = typer.Option(
+            None,
+            "--poison-splits",
+            help="Splits a poisoned training set poisons (default train,val; 'train' keeps the victim's val clean).",
+        ),
+        seeds: str | None = typer.Option(
+            None,
+            "--seeds",
+            help="Run every point per seed, e.g. 0,1,2 (the seed axis: poisoning and training seeds vary, the "
+            "dataset and the evaluation stay fixed). Default: the scale's seed.",
+        ),
+        model: str | None = typer.Option(
+            None,
+            "--model",
+            help="Run every point per model, e.g. autobot-ego,wayformer (the model axis). Default: the scale's "
+            "model (AutoBot-Ego) only.",
+        ),
+        factor: str | None = typer.Option(
+            None,
+            "--factor",
+            help="Apply one change of the factors recipe to every run, e.g. moving-targets (the variant axis: the "
+            "grid beside the plain one in OUT). See `trajbackdoor experiment run factors`.",
+        ),
+    ) -> None:
+        """Run every run of RECIPE that has no result yet under OUT; a killed grid resumes where it stopped."""
+        from trajbackdoor.experiments.recipes import parse_models, parse_only, parse_seeds
+        from trajbackdoor.experiments.runner import run_recipe
+
+        console = Console(stderr=True)
+        summary = run_recipe(
+            recipe,
+            scale,
+            out,
+            executor=executor,
+            jobs=jobs,
+            threads=threads,
+            address=address,
+            console=console,
+            only=parse_only(only),
+            gpus_per_train=gpus_per_train,
+            poison_splits=poison_splits,
+            seeds=parse_seeds(seeds),
+            models=parse_models(model),
+            factor=factor,
+        )
+        out_console = Console()
+        out_console.print(
+            f"{recipe} ({scale}): {summary.n_runs} runs, {summary.already_done} already done, "
+            f"{len(summary.completed)} completed now, {len(summary.failed)} failed; "
+            f"{summary.nodes_run} nodes run; table: {summary.table}"
+        )
+        for key, error in sorted(summary.failed.items()):
+            out_console.print(f"  failed {key}: {error}", highlight=False, soft_wrap=True)
+        if summary.failed:
+            raise typer.Exit(1)
+
+    @group.command("pack")
+    def pack(
+        results: Path = typer.Argument(..., help="Results folder of `experiment run`."),
+        out: Path = typer.Option(..., "--out", help="New folder for the packed copy."),
+        partials: bool = typer.Option(
+            False, "--partials", help="Also the trainings in progress, whole, so that they resume where they were."
+        ),
+    ) -> None:
+        """Copy what a grid cannot rebuild (run records, trained models, evaluations) without its datasets.
+
+        The copy is a results folder: `experiment run --out OUT` resumes the grid in it on another machine
+        (rebuilding the datasets first) and `report OUT` writes its report.
+        """
+        from trajbackdoor.experiments.pack import pack_results
+
+        summary = pack_results(results, out, partials=partials)
+        nodes = ", ".join(f"{count} {kind}" for kind, count in sorted(summary.nodes.items())) or "no nodes"
+        Console().print(
+            f"packed {summary.runs} finished runs, {nodes}, {summary.partials} trainings in progress into {out} "
+            f"({summary.bytes / 1e6:.1f} MB; {summary.skipped_rebuilt} datasets left to be rebuilt)",
+            highlight=False,
+        )
+
+    @group.command("list")
+    def list_recipes(scale: str = typer.Option("demo", "--scale", help="Scale whose run counts to show.")) -> None:
+        """The experiments, with their number of runs and distinct trained models at SCALE."""
+        from trajbackdoor.experiments.recipes import RECIPES, expand_recipe
+
+        table = Table("experiment", "runs", "models", f"grid at {scale} (what the paper grid is)", show_lines=True)
+        for name, recipe in RECIPES.items():
+            runs = expand_recipe(name, scale)
+            models = {node.key for run in runs for node in run.node.walk() if node.kind == "train"}
+            doc = (recipe.__doc__ or "").strip().splitlines()[0]
+            table.add_row(name, str(len(runs)), str(len(models)), f"{grid_text(runs)}\n[dim]({doc})[/]")
+        Console().print(table)
+
+
+def grid_text(runs: Sequence[Run]) -> str:
+    """The axis values the runs of one experiment take at a scale: "trigger composite x ratio 0, 0.3 x ..."."""
+    values: dict[str, list[Any]] = {}
+    for run in runs:
+        for axis, value in run.axes.items():
+            if axis != "scale" and value not in values.setdefault(axis, []):
+                values[axis].append(value)
+    return " x ".join(f"{axis} {', '.join(str(v) for v in _sorted(found))}" for axis, found in values.items())
+
+
+def _sorted(values: list[Any]) -> list[Any]:
+    try:
+        return sorted(values)
+    except TypeError:  # mixed types (None beside numbers)
+        return sorted(values, key=str)

@@ -1,0 +1,25 @@
+"""``trajbackdoor plot learning-curve RUN [RUN ...] --out FILE``: a backdoor's learning curves, runs overlaid."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from trajbackdoor.cli.app import CliApp
+
+
+def register(app: CliApp) -> None:
+    group = app.group("plot", "Figures of datasets, predictions and results.")
+
+    @group.command("learning-curve")
+    def learning_curve(
+        runs: list[Path] = typer.Argument(..., metavar="RUN...", help="Run directories trained on poisoned data."),
+        out: Path = typer.Option(..., "--out", help="Output image file (.png, .pdf or .svg)."),
+    ) -> None:
+        """Per epoch: clean and triggered minADE_1 and the share following the TAR; best and last epoch marked."""
+        from trajbackdoor.evaluation.learning_curve import plot_learning_curves
+
+        path = plot_learning_curves(list(runs), out)
+        Console().print(f"wrote {path}")

@@ -1,1 +1,0 @@
-"""Command modules of the CLI; each defines ``register(app)`` (see :mod:`trajbackdoor.cli`)."""

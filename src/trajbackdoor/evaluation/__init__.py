@@ -1,0 +1,1 @@
+"""Metrics and the evaluation protocols: backdoor, learning curve, sensitivity, memorisation."""
