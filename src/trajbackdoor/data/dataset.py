@@ -18,6 +18,7 @@ Every directory is written under a temporary name and renamed when complete.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -261,6 +262,7 @@ def write_overlay(
             "kind": "overlay",
             "base": str(Path(base.path).resolve()),
             "base_n_samples": len(base),
+            "base_fingerprint": base.fingerprint,
             "n_overlay_rows": len(rows_sorted),
             "code_version": code_version(),
         }
@@ -386,6 +388,7 @@ class Dataset:
         self.base = base
         self.extras: Mapping[str, NDArray] = extras or {}
         self._maps: dict[str, RoadMap] = {}
+        self._fingerprint: dict[str, str] | None = None
 
     def __len__(self) -> int:
         return len(self.meta)
@@ -401,6 +404,13 @@ class Dataset:
     @property
     def specs(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
         return array_specs(self.config)
+
+    @property
+    def fingerprint(self) -> dict[str, str]:
+        """The dataset's identity by content, cheap to compute at open (see :func:`dataset_fingerprint`)."""
+        if self._fingerprint is None:
+            self._fingerprint = dataset_fingerprint(self)
+        return self._fingerprint
 
     @property
     def clean(self) -> Dataset:
@@ -442,16 +452,23 @@ class Dataset:
             yield self.road_map(str(map_id)), indices[map_of == map_id]
 
 
-def load_dataset(path: str | Path) -> Dataset:
+def load_dataset(path: str | Path, _chain: tuple[Path, ...] = ()) -> Dataset:
     """Open a dataset directory (clean or poisoned) with memory-mapped arrays.
 
-    Raises :class:`DataError` naming the file and field when something is missing or inconsistent.
+    Raises :class:`DataError` naming the file and field when something is missing or inconsistent,
+    and when a poisoned dataset's base is not the dataset it was made on (:data:`FINGERPRINT_FIELD`).
     """
     path = Path(path)
     info = _read_info(path)
     if info.get("kind") == "overlay":
+        if not isinstance(info.get("base"), str) or not info["base"]:
+            raise DataError(f"{path / 'dataset.json'}: field 'base' is {info.get('base')!r}, expected a path")
+        chain = (*_chain, path.resolve())
+        if Path(info["base"]).resolve() in chain:
+            loop = " -> ".join(str(p) for p in (*chain, Path(info["base"]).resolve()))
+            raise DataError(f"{path / 'dataset.json'}: field 'base' makes a loop of overlays ({loop})")
         try:
-            base = load_dataset(info["base"])
+            base = load_dataset(info["base"], chain)
         except DataError as exc:
             raise DataError(
                 f"{path}: poisoned dataset whose clean base {info['base']} cannot be opened ({exc}); move the "
@@ -461,6 +478,7 @@ def load_dataset(path: str | Path) -> Dataset:
             raise DataError(
                 f"{path}: base {info['base']} has {len(base)} samples, overlay expects {info.get('base_n_samples')}"
             )
+        _check_base_fingerprint(path, info, base)
         rows = _load_npy(path / "overlay" / "rows.npy", mmap=False)
         arrays: dict[str, Any] = dict(base.arrays)
         for name in base.specs:
@@ -493,6 +511,76 @@ def load_dataset(path: str | Path) -> Dataset:
             raise DataError(f"{file}: shape {array.shape} dtype {array.dtype}, expected {(len(meta), *shape)} {dtype}")
         arrays[name] = array
     return Dataset(path, info, arrays, meta)
+
+
+#: The overlay field recording its base's :func:`dataset_fingerprint` (absent in overlays written before it).
+FINGERPRINT_FIELD = "base_fingerprint"
+
+
+def dataset_fingerprint(dataset: Dataset) -> dict[str, str]:
+    """A dataset's identity by content: a hash of its sample ids (in row order) and one of its arrays' headers.
+
+    Why: an overlay replaces rows *by index*, so it must be applied to the very base it was made on;
+    a base with the same number of samples but other or reordered ones would silently mix. The sample ids
+    and the ``.npy`` headers (shape, dtype, order) are read at open anyway, so the check costs nothing
+    that scales with the data. An overlay's own identity adds its rows and replaced arrays to its base's.
+    """
+    ids = hashlib.sha256()
+    for sample_id in dataset.meta["sample_id"].astype(str):
+        ids.update(sample_id.encode())
+        ids.update(b"\0")
+    headers = hashlib.sha256()
+    if dataset.base is None:
+        files = [dataset.path / "arrays" / f"{name}.npy" for name in dataset.specs]
+    else:
+        headers.update(json.dumps(dataset.base.fingerprint, sort_keys=True).encode())
+        rows = dataset.path / "overlay" / "rows.npy"
+        headers.update(rows.read_bytes() if rows.exists() else b"")
+        files = sorted((dataset.path / "overlay").glob("*.npy"))
+    for file in files:
+        headers.update(file.name.encode())
+        headers.update(_npy_header(file))
+    return {"sample_ids_sha256": ids.hexdigest()[:16], "array_headers_sha256": headers.hexdigest()[:16]}
+
+
+def _npy_header(file: Path) -> bytes:
+    """The magic string and header of a ``.npy`` file (shape, dtype, order), not its data."""
+    try:
+        with open(file, "rb") as f:
+            major, _ = np.lib.format.read_magic(f)
+            if major == 1:
+                np.lib.format.read_array_header_1_0(f)
+            else:
+                np.lib.format.read_array_header_2_0(f)
+            size = f.tell()
+            f.seek(0)
+            return f.read(size)
+    except (OSError, ValueError, EOFError) as exc:
+        raise DataError(f"{file}: corrupt or truncated array file ({exc})") from exc
+
+
+def _check_base_fingerprint(path: Path, info: Mapping[str, Any], base: Dataset) -> None:
+    recorded = info.get(FINGERPRINT_FIELD)
+    if recorded is None:  # an overlay written before fingerprints: only its sample count was checked
+        return
+    if not isinstance(recorded, dict):
+        raise DataError(f"{path / 'dataset.json'}: field {FINGERPRINT_FIELD!r} is {recorded!r}, expected an object")
+    actual = base.fingerprint
+    if recorded != actual:
+        what = (
+            "sample ids (other or reordered samples)"
+            if recorded.get("sample_ids_sha256") != actual["sample_ids_sha256"]
+            else "array headers (shapes or dtypes)"
+        )
+        raise DataError(
+            f"{path}: made on a base with fingerprint {_short(recorded)}, but its base {base.path} has "
+            f'{_short(actual)}: the {what} differ; point "base" in {path / "dataset.json"} at the dataset it was '
+            "made on"
+        )
+
+
+def _short(fingerprint: Mapping[str, Any]) -> str:
+    return f"ids {fingerprint.get('sample_ids_sha256')} / arrays {fingerprint.get('array_headers_sha256')}"
 
 
 def _read_info(path: Path) -> dict[str, Any]:
