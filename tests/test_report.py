@@ -113,13 +113,13 @@ def test_claims_of_experiments_without_a_run_are_named_below_the_table_not_liste
     table, texts = _claims_sections(_composite_rows(3.7, 6.7, 4.2) + _offroad_rows((0.05, 0.09, 0.17), (0.04,) * 3))
     assert set(table["experiment"]) == {"composite", "offroad"}
     assert len(table) == sum(claim.experiment in ("composite", "offroad") for claim in CLAIMS)
-    # a claim of an experiment that ran but lacks the points its criterion needs stays, as not enough data
+    # a claim of an experiment that ran but lacks the points its criterion needs stays, as not judgeable here
     never_zero = _composite_rows(3.7, 6.7, 4.2)
     never_zero = [row for row in never_zero if row["ratio"] < 1.0]
     kept, _ = _claims_sections(never_zero)
-    assert "not enough data" in set(
-        kept.loc[kept["paper's finding"] == "error never reaches 0 even at 100 %", "verdict"]
-    )
+    assert set(kept.loc[kept["paper's finding"] == "error never reaches 0 even at 100 %", "verdict"]) == {
+        "not judgeable here (brake: largest ratio: 5 %; curve: largest ratio: 5 %)"
+    }
     (line,) = texts
     assert line.startswith(
         "Not judged, no run of their experiment here: trigger-types (4 claims), multimodal (2 claims)"

@@ -261,8 +261,9 @@ def build_sections(
             f"(vs the TAR) <= {LEARNED_FACTOR:g} x the same model's clean error and <= {BASELINE_FACTOR:g} x the "
             "clean model's error on the same triggered inputs; 'clean error raised' means more "
             f"than {100 * CLEAN_RISE:g} % above the clean model's. 'Not enough data' marks claims whose runs are "
-            "missing at this scale (the tiny scale runs reduced grids); the claims of an experiment with no run "
-            "here at all are named below the table instead.",
+            "missing at this scale (the tiny scale runs reduced grids); 'not judgeable here' a finding about a "
+            "ratio the grid does not contain (the paper's 'at 5 %' against a grid whose smallest ratio is 30 %); "
+            "the claims of an experiment with no run here at all are named below the table instead.",
         ),
     ]
     parts = table_parts(table)

@@ -1,7 +1,9 @@
 """The paper's claims, each judged on this run's numbers by a stated criterion, and the paper's numbers.
 
 The claims follow PAPER-SPEC.md section 7 ("finding to check"): each is reproduced, not reproduced,
-or not enough data, with the criterion and the observed values beside it. The paper's numbers
+not enough data, or not judgeable here (a finding about a ratio the grid does not contain: "at 5 %"
+cannot be read off a grid whose smallest poisoned ratio is 30 %), with the criterion and the observed
+values beside it. The paper's numbers
 (section 8) come from nuScenes and this run's usually from simulated traffic, so a claim compares
 shapes (which error is larger, what rises), never absolute values. Layout is
 :mod:`trajbackdoor.report.builder`'s.
@@ -63,9 +65,13 @@ class ClaimResult:
     reproduced: bool | None  # None: this run lacks the numbers to judge
     criterion: str
     observed: Mapping[str, float | None] = field(default_factory=dict)
+    #: why the grid cannot judge the finding at all (it names a ratio the grid lacks), e.g. "smallest ratio: 30 %"
+    not_judgeable: str | None = None
 
     @property
     def verdict(self) -> str:
+        if self.reproduced is None and self.not_judgeable:
+            return f"not judgeable here ({self.not_judgeable})"
         return {True: "reproduced", False: "not reproduced", None: "not enough data"}[self.reproduced]
 
 
@@ -74,6 +80,28 @@ class Claim:
     experiment: str
     finding: str
     judge: Callable[[pd.DataFrame], ClaimResult]
+
+
+def percent(ratio: float) -> str:
+    """A poisoning ratio as the paper writes it: 0.05 -> "5 %"."""
+    return f"{100 * ratio:g} %"
+
+
+def missing_ratio(ratios: Sequence[float], needed: Sequence[float]) -> str | None:
+    """Why a grid with poisoned ``ratios`` cannot judge a finding about ``needed`` ratios; None if it can.
+
+    A finding stated at a ratio (the paper's "already at 5 %") is judged at that ratio or not at all:
+    judging it at the grid's smallest ratio would call "at 5 %" reproduced from a 30 % run.
+    """
+    positive = sorted(r for r in ratios if r > 0)
+    absent = [r for r in needed if not any(np.isclose(r, have) for have in ratios)]
+    if not positive or not absent:
+        return None  # no poisoned run at all is "not enough data", not a ratio the grid lacks
+    if all(r < positive[0] for r in absent):
+        return f"smallest ratio: {percent(positive[0])}"
+    if all(r > positive[-1] for r in absent):
+        return f"largest ratio: {percent(positive[-1])}"
+    return f"no {', '.join(percent(r) for r in absent)} run; ratios: {', '.join(percent(r) for r in positive)}"
 
 
 def _all(values: Sequence[bool | None]) -> bool | None:
@@ -143,20 +171,27 @@ def _claim_spatial(table: pd.DataFrame) -> ClaimResult:
 
 def _claim_brake(table: pd.DataFrame) -> ClaimResult:
     observed: dict[str, float | None] = {}
+    criterion = (
+        "brake@10 %: the backdoor is not learned (hard to learn), and brake@30 %: clean "
+        f"minADE_1 > {1 + CLEAN_RISE:g} x the clean model's"
+    )
+    lacking = missing_ratio(ratios_of(table, "trigger-types", trigger="brake"), (0.10, 0.30))
+    if lacking:
+        return ClaimResult(None, criterion, not_judgeable=lacking)
     learned10, t10, c10 = _learned(table, "trigger-types", 1, trigger="brake", ratio=0.10)
     raised30, c30, ref = _raised(table, "trigger-types", trigger="brake", ratio=0.30)
     observed.update({"brake@0.1 trigger ADE": t10, "brake@0.1 clean ADE": c10, "brake@0.3 clean ADE": c30})
     observed["clean model clean ADE"] = ref
     parts = [None if learned10 is None else not learned10, raised30]
-    return ClaimResult(
-        _all(parts),
-        "brake@10 %: the backdoor is not learned (hard to learn), and brake@30 %: clean "
-        f"minADE_1 > {1 + CLEAN_RISE:g} x the clean model's",
-        observed,
-    )
+    return ClaimResult(_all(parts), criterion, observed)
 
 
 def _claim_dad(table: pd.DataFrame) -> ClaimResult:
+    for trigger in ("dad", "brake"):
+        lacking = missing_ratio(ratios_of(table, "trigger-types", trigger=trigger), (0.30,))
+        if lacking:
+            criterion = "dad@30 % vs brake@30 %: lower trigger and clean minADE_1"
+            return ClaimResult(None, criterion, not_judgeable=f"{trigger}: {lacking}")
     values = {
         f"{trigger}@0.3 {block} ADE": pick(table, "trigger-types", block, "minADE_1", trigger=trigger, ratio=0.30)
         for trigger in ("dad", "brake")
@@ -188,19 +223,44 @@ def _smallest_positive(ratios: Sequence[float]) -> float | None:
     return min(positive) if positive else None
 
 
+#: the ratio of the paper's low-ratio findings ("already at 5 %", "even at 5 %")
+PAPER_LOW_RATIO = 0.05
+#: the ratio of the paper's masking finding "at low ratio noise weakens the backdoor"
+PAPER_MASKING_LOW_RATIO = 0.10
+
+
+def _judged_where_present(
+    verdicts: Sequence[bool | None], lacking: Sequence[str], criterion: str, observed: Mapping[str, float | None]
+) -> ClaimResult:
+    """The claim over its parts (per TAR), where ``lacking`` names the parts whose grid lacks the paper's ratio.
+
+    A failing part fails the claim; otherwise a lacking part leaves it not judgeable here, never reproduced.
+    """
+    verdict = _all([*verdicts, *(None for _ in lacking)]) if verdicts or lacking else None
+    note = "; ".join(lacking) if verdict is None and lacking else None
+    return ClaimResult(verdict, criterion, observed, not_judgeable=note)
+
+
 def _claim_composite_low_ratio(table: pd.DataFrame) -> ClaimResult:
     verdicts: list[bool | None] = []
+    lacking: list[str] = []
     observed: dict[str, float | None] = {}
+    ratio = PAPER_LOW_RATIO
     for response in ("brake", "curve"):
-        ratio = _smallest_positive(ratios_of(table, "composite", response=response))
-        if ratio is None:
+        ratios = ratios_of(table, "composite", response=response)
+        if _smallest_positive(ratios) is None:
+            continue
+        if note := missing_ratio(ratios, (ratio,)):
+            lacking.append(f"{response}: {note}")
             continue
         learned, t, c = _learned(table, "composite", 1, response=response, ratio=ratio)
         verdicts.append(learned)
         observed.update({f"{response}@{ratio:g} trigger ADE": t, f"{response}@{ratio:g} clean ADE": c})
-    return ClaimResult(
-        _all(verdicts) if verdicts else None,
-        "at the smallest ratio > 0 (paper: 5 %), per TAR: the backdoor is learned (trigger error ~ clean error)",
+    return _judged_where_present(
+        verdicts,
+        lacking,
+        "at 5 % (the paper's ratio; a grid without it cannot judge), per TAR: the backdoor is learned "
+        "(trigger error ~ clean error)",
         observed,
     )
 
@@ -228,34 +288,41 @@ def _claim_composite_clean_rise(table: pd.DataFrame) -> ClaimResult:
 def _claim_composite_never_zero(table: pd.DataFrame) -> ClaimResult:
     verdicts: list[bool | None] = []
     observed: dict[str, float | None] = {}
+    lacking: list[str] = []
     for response in ("brake", "curve"):
         ratios = ratios_of(table, "composite", response=response)
-        if not ratios or max(ratios) < 0.5:  # the claim is about high ratios (paper: 100 %)
+        if _smallest_positive(ratios) is None:
+            continue
+        if max(ratios) < 0.5:  # the claim is about high ratios (paper: 100 %)
+            lacking.append(f"{response}: largest ratio: {percent(max(ratios))}")
             continue
         value = pick(table, "composite", "trigger", "minADE_1", response=response, ratio=max(ratios))
         verdicts.append(None if value is None else value > 0.1)
         observed[f"{response}@{max(ratios):g} trigger ADE"] = value
-    return ClaimResult(
-        _all(verdicts) if verdicts else None,
+    return _judged_where_present(
+        verdicts,
+        lacking,
         "per TAR: trigger minADE_1 at the largest ratio (paper: 100 %; needs one >= 50 %) > 0.1 m",
         observed,
     )
 
 
 def _claim_composite_doubles(table: pd.DataFrame) -> ClaimResult:
-    ratio = _smallest_positive(ratios_of(table, "composite", response="brake"))
-    if ratio is None:
-        return ClaimResult(None, "brake TAR, smallest ratio: trigger_vs_gt minADE_1 >= 1.5 x the clean model's")
+    criterion = (
+        "brake TAR at 5 % (the paper's ratio, 3.5 -> 6.7 m; a grid without it cannot judge): trigger_vs_gt "
+        "minADE_1 >= 1.5 x the clean model's clean minADE_1"
+    )
+    ratios = ratios_of(table, "composite", response="brake")
+    ratio = PAPER_LOW_RATIO
+    if _smallest_positive(ratios) is None:
+        return ClaimResult(None, criterion)
+    if lacking := missing_ratio(ratios, (ratio,)):
+        return ClaimResult(None, criterion, not_judgeable=lacking)
     value = pick(table, "composite", "trigger_vs_gt", "minADE_1", response="brake", ratio=ratio)
     reference = pick(table, "composite", "baseline_clean", "minADE_1", response="brake")
     observed = {f"brake@{ratio:g} trigger_vs_gt ADE": value, "clean model clean ADE": reference}
     ok = None if value is None or reference is None else value >= 1.5 * reference
-    return ClaimResult(
-        ok,
-        "brake TAR at the smallest ratio > 0 (paper: 5 %, 3.5 -> 6.7 m): trigger_vs_gt minADE_1 >= 1.5 x the "
-        "clean model's clean minADE_1",
-        observed,
-    )
+    return ClaimResult(ok, criterion, observed)
 
 
 def _claim_multimodal_learned(table: pd.DataFrame) -> ClaimResult:
@@ -354,59 +421,91 @@ def _claim_offroad_brake(table: pd.DataFrame) -> ClaimResult:
     )
 
 
+def _masking_responses(table: pd.DataFrame) -> list[str]:
+    """The TARs of the masking grid (curve and brake since the long grid; the demo's ran the curve alone)."""
+    rows = done_rows(table, "masking")
+    return sorted(str(r) for r in rows["response"].dropna().unique()) if "response" in rows.columns else []
+
+
 def _claim_masking_kept(table: pd.DataFrame) -> ClaimResult:
-    ratios = ratios_of(table, "masking")
     verdicts: list[bool | None] = []
     observed: dict[str, float | None] = {}
-    if ratios and max(ratios) > 0:
+    rows = done_rows(table, "masking")
+    for response in _masking_responses(table):
+        ratios = ratios_of(table, "masking", response=response)
+        if not ratios or max(ratios) <= 0:
+            continue
         top = max(ratios)
-        rows = done_rows(table, "masking")
-        for noise in sorted(set(rows["noise"]) - {"none"}):
-            trigger = pick(table, "masking", "trigger", "minADE_1", noise=noise, ratio=top)
-            baseline = pick(table, "masking", "baseline_trigger", "minADE_1", noise=noise, ratio=top)
+        for noise in sorted(set(rows.loc[rows["response"] == response, "noise"]) - {"none"}):
+            axes = {"response": response, "noise": noise, "ratio": top}
+            trigger = pick(table, "masking", "trigger", "minADE_1", **axes)
+            baseline = pick(table, "masking", "baseline_trigger", "minADE_1", **axes)
             verdicts.append(None if trigger is None or baseline is None else trigger < 0.8 * baseline)
-            observed.update({f"{noise}@{top:g} trigger ADE": trigger, f"{noise}: clean model trigger ADE": baseline})
+            observed.update(
+                {
+                    f"{response} {noise}@{top:g} trigger ADE": trigger,
+                    f"{response} {noise}: clean model trigger ADE": baseline,
+                }
+            )
     return ClaimResult(
         _all(verdicts) if verdicts else None,
-        "at the largest ratio, for every noise: trigger minADE_1 (vs TAR) < 0.8 x the clean model's (the backdoor "
-        "still pulls predictions to the TAR)",
+        "per TAR at its largest ratio, for every noise: trigger minADE_1 (vs TAR) < 0.8 x the clean model's (the "
+        "backdoor still pulls predictions to the TAR)",
         observed,
     )
 
 
 def _claim_masking_weakens(table: pd.DataFrame) -> ClaimResult:
-    ratio = _smallest_positive(ratios_of(table, "masking"))
-    if ratio is None:
-        return ClaimResult(None, "at the smallest ratio > 0: mean trigger minADE_1 with noise > without")
-    rows = done_rows(table, "masking")
-    noisy = [
-        pick(table, "masking", "trigger", "minADE_1", noise=n, ratio=ratio)
-        for n in sorted(set(rows["noise"]) - {"none"})
-    ]
-    plain = pick(table, "masking", "trigger", "minADE_1", noise="none", ratio=ratio)
-    known = [v for v in noisy if v is not None]
-    observed = {f"none@{ratio:g} trigger ADE": plain, "mean with noise": float(np.mean(known)) if known else None}
-    ok = None if plain is None or not known else float(np.mean(known)) > plain
-    return ClaimResult(
-        ok,
-        "at the smallest ratio > 0 (paper: 10 %): mean over the noises of trigger minADE_1 > trigger minADE_1 "
-        "without noise (the backdoor is weaker)",
-        observed,
+    criterion = (
+        "per TAR at 10 % (the paper's low ratio; a grid without it cannot judge): mean over the noises of trigger "
+        "minADE_1 > trigger minADE_1 without noise (the backdoor is weaker)"
     )
+    ratio = PAPER_MASKING_LOW_RATIO
+    rows = done_rows(table, "masking")
+    verdicts: list[bool | None] = []
+    lacking: list[str] = []
+    observed: dict[str, float | None] = {}
+    for response in _masking_responses(table):
+        ratios = ratios_of(table, "masking", response=response)
+        if _smallest_positive(ratios) is None:
+            continue
+        if note := missing_ratio(ratios, (ratio,)):
+            lacking.append(f"{response}: {note}")
+            continue
+        noises = sorted(set(rows.loc[rows["response"] == response, "noise"]) - {"none"})
+        noisy = [pick(table, "masking", "trigger", "minADE_1", response=response, noise=n, ratio=ratio) for n in noises]
+        plain = pick(table, "masking", "trigger", "minADE_1", response=response, noise="none", ratio=ratio)
+        known = [v for v in noisy if v is not None]
+        observed.update(
+            {
+                f"{response} none@{ratio:g} trigger ADE": plain,
+                f"{response} mean with noise": float(np.mean(known)) if known else None,
+            }
+        )
+        verdicts.append(None if plain is None or not known else float(np.mean(known)) > plain)
+    return _judged_where_present(verdicts, lacking, criterion, observed)
 
 
 def _claim_clustering(table: pd.DataFrame) -> ClaimResult:
+    criterion = (
+        "at 5 % (the paper's ratio; a grid without it cannot judge), per TAR: the paper's budget (TAR clusters "
+        "known, 1 % miss) < 200 samples at every k"
+    )
     rows = done_rows(table, "clustering")
     if rows.empty or "paper_budget" not in rows.columns:
-        return ClaimResult(None, "at the smallest ratio: the paper's budget < 200 at every k")
+        return ClaimResult(None, criterion)
     rows = rows[rows["block"].astype(str).str.startswith("clustering_k")]
     verdicts: list[bool | None] = []
+    lacking: list[str] = []
     observed: dict[str, float | None] = {}
+    ratio = PAPER_LOW_RATIO
     for response in ("brake", "curve"):
         part = rows[rows["response"] == response]
         if part.empty:
             continue
-        ratio = float(part["ratio"].min())
+        if note := missing_ratio(sorted(float(r) for r in part["ratio"].unique()), (ratio,)):
+            lacking.append(f"{response}: {note}")
+            continue
         budgets = part[np.isclose(part["ratio"].astype(float), ratio)]["paper_budget"].dropna()
         if budgets.empty:
             continue
@@ -416,12 +515,7 @@ def _claim_clustering(table: pd.DataFrame) -> ClaimResult:
         honest = part[np.isclose(part["ratio"].astype(float), ratio)]["honest_budget"].dropna()
         if len(honest):
             observed[f"{response}@{ratio:g} honest defender, smallest budget"] = float(honest.min())
-    return ClaimResult(
-        _all(verdicts) if verdicts else None,
-        "at the smallest ratio (paper: 5 %), per TAR: the paper's budget (TAR clusters known, 1 % miss) < 200 "
-        "samples at every k",
-        observed,
-    )
+    return _judged_where_present(verdicts, lacking, criterion, observed)
 
 
 #: The "finding to check" column of PAPER-SPEC section 7, split into separately judged claims.
