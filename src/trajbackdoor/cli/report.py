@@ -16,12 +16,18 @@ def register(app: CliApp) -> None:
         results: Path = typer.Argument(..., help="Results directory of `trajbackdoor experiment run`."),
         out: Path = typer.Option(Path("report"), "--out", help="Report directory (must not exist)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier report in OUT."),
+        beside: list[Path] = typer.Option(
+            [],
+            "--beside",
+            help="Another grid's results.csv (e.g. docs/demo-report/results.csv) whose verdicts the fidelity "
+            "table shows beside this grid's; repeatable.",
+        ),
     ) -> None:
         """Write report.md and a self-contained report.html (every figure inlined) for RESULTS."""
         from trajbackdoor.report.builder import build_report
 
         check_results_dir(results)
-        path = build_report(results, out, overwrite=overwrite)
+        path = build_report(results, out, overwrite=overwrite, beside=beside)
         Console().print(f"wrote {path / 'report.md'} and {path / 'report.html'}")
 
 

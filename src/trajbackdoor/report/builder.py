@@ -333,15 +333,21 @@ def _axes_text(axes: Mapping[str, Any]) -> str:
     return ", ".join(f"{k}={v}" for k, v in axes.items() if k != "scale")
 
 
-def build_report(results: str | Path, out: str | Path, overwrite: bool = False) -> Path:
+def build_report(
+    results: str | Path, out: str | Path, overwrite: bool = False, beside: Sequence[str | Path] = ()
+) -> Path:
     """Write ``report.md``, ``report.html``, ``figures/`` and ``results.csv`` into ``out``; returns ``out``.
 
     ``out`` must not exist, unless it holds an earlier report and ``overwrite`` is set. Written
     under a temporary name and renamed, so a half-written report never replaces a good one.
+    ``beside``: other grids' ``results.csv`` (a demo-scale report's) whose verdicts the fidelity table
+    (:mod:`trajbackdoor.report.fidelity`) puts beside this grid's; the table is there whenever ``beside``
+    is given or a point of this grid ran several seeds.
     """
     from trajbackdoor.experiments.runner import load_results_table, write_results_table
     from trajbackdoor.report.curves import insert_learning_curve_table
     from trajbackdoor.report.factors import insert_factors_table
+    from trajbackdoor.report.fidelity import insert_fidelity_table, load_reference, reference_label, seed_tables
     from trajbackdoor.report.leaderboard import insert_leaderboard
 
     results, out = Path(results), Path(out)
@@ -350,9 +356,11 @@ def build_report(results: str | Path, out: str | Path, overwrite: bool = False) 
     if out.exists() and not (overwrite and (out / REPORT_MARKER).exists()):
         hint = "pass --overwrite to replace it" if (out / REPORT_MARKER).exists() else "choose another --out"
         raise ConfigError(f"{out}: output folder already exists; {hint}")
+    references = {reference_label(path): load_reference(path) for path in beside}  # refused before writing
     write_results_table(results)
     table = load_results_table(results)
     records = _run_records(results)
+    scales = sorted({str(r["axes"].get("scale")) for r in records})
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -362,6 +370,9 @@ def build_report(results: str | Path, out: str | Path, overwrite: bool = False) 
         sections = insert_learning_curve_table(sections, table, results)  # report/curves.py
         sections = insert_factors_table(sections, table, results)  # report/factors.py
         sections = insert_leaderboard(sections, table, tmp / "figures")  # report/leaderboard.py
+        if references or seed_tables(table):
+            scale = scales[0] if len(scales) == 1 else "this"
+            sections = insert_fidelity_table(sections, table, references, scale)  # report/fidelity.py
         (tmp / "report.md").write_text(render_markdown(sections, "figures", tmp / "figures"))
         (tmp / "report.html").write_text(render_html(sections, "trajbackdoor experiment report"))
         table.to_csv(tmp / "results.csv", index=False)
