@@ -97,7 +97,8 @@ def test_fidelity_table_judges_every_finding_on_the_realistic_attack_beside_the_
     assert "brake@0.05 trigger ADE = 4.17 (2.00-8.50)" in low["observed (mean; min-max over seeds)"]
     assert "curve@0.05 trigger ADE = 2.50;" in low["observed (mean; min-max over seeds)"]  # equal seeds: no range
     # the reference's only ratio is 30 %: its 5 % findings are not judgeable, never reproduced
-    assert low["demo-report: verdict"] == "not judgeable here (brake: smallest ratio: 30 %; curve: smallest ratio: 30 %)"
+    both = "brake: smallest ratio: 30 %; curve: smallest ratio: 30 %"
+    assert low["demo-report: verdict"] == f"not judgeable here ({both})"
     doubles = rows.loc["at 5 % trigger_vs_gt roughly doubles"]
     assert doubles["demo-report: verdict"] == "not judgeable here (smallest ratio: 30 %)"
 
@@ -128,7 +129,7 @@ def test_fidelity_table_falls_back_to_the_plain_part_and_sits_before_the_paper_n
 
 
 def test_a_reference_must_be_a_results_table(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="no results.csv"):
+    with pytest.raises(ConfigError, match=r"no results\.csv"):
         load_reference(tmp_path)
     (tmp_path / "results.csv").write_text("a,b\n1,2\n")
     with pytest.raises(ConfigError, match="not a results table"):
