@@ -1,11 +1,11 @@
-# The two commands of the README: `make demo` and `make test`. Both create .venv when it is missing.
+# The commands of the README: `make demo`, `make test` and `make test-fast` (no slow tests). Each creates .venv when missing.
 VENV ?= .venv
 PYTHON ?= python3
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 DEMO_OUT ?= demo-output
 
-.PHONY: demo test lint typecheck pytest install clean-demo
+.PHONY: demo test test-fast lint typecheck pytest pytest-fast install clean-demo
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -27,7 +27,12 @@ typecheck: $(STAMP)
 pytest: $(STAMP)
 	$(BIN)/pytest -q
 
+pytest-fast: $(STAMP)
+	$(BIN)/pytest -q -m "not slow"
+
 test: lint typecheck pytest
+
+test-fast: lint typecheck pytest-fast
 
 demo: $(STAMP)
 	$(BIN)/trajbackdoor demo --out $(DEMO_OUT)

@@ -98,9 +98,9 @@ def test_poisoning_an_empty_split_is_an_error(nus: Dataset, tmp_path: Path) -> N
 
 
 def _readme_commands() -> list[list[str]]:
-    """The ``trajbackdoor ...`` lines of the README's command-line block, comments dropped."""
-    text = (REPO / "README.md").read_text()
-    block = text.split("## The command line", 1)[1].split("```bash", 1)[1].split("```", 1)[0]
+    """The ``trajbackdoor ...`` lines of the command-line reference (docs/cli.md), comments dropped."""
+    text = (REPO / "docs" / "cli.md").read_text()
+    block = text.split("## Commands", 1)[1].split("```bash", 1)[1].split("```", 1)[0]
     lines = [line.split("  #", 1)[0].strip() for line in block.splitlines()]
     return [shlex.split(line)[1:] for line in lines if line.startswith("trajbackdoor ")]
 
@@ -116,7 +116,7 @@ def _parse(command: Any, name: str, args: list[str], parent: Any = None) -> Any:
 
 
 def test_readme_commands_parse_and_compare_like_with_like() -> None:
-    """Every README command line is accepted by the app; every trained model of the walk-through has K = 1
+    """Every command line of docs/cli.md is accepted by the app; every trained model of the walk-through has K = 1
     (the masked model is compared with the clean and the poisoned ones); the AV2 import names its split."""
     root = typer.main.get_command(build_app())
     parsed = [_parse(root, "trajbackdoor", args) for args in _readme_commands()]
