@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
+import signal
 import sys
 from dataclasses import dataclass, field
 from typing import NoReturn
@@ -19,6 +20,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from trajbackdoor import cli
+from trajbackdoor.core import processes
 from trajbackdoor.core.errors import TrajBackdoorError
 
 console = Console(stderr=True)
@@ -71,17 +73,21 @@ def main(argv: list[str] | None = None) -> None:
     """Entry point: run the app and exit with a status a script can test.
 
     0: done; 1: a command that ran but failed (``experiment run`` with a failed run); 2: bad input
-    (a project error or a usage error, printed as one line); 130: interrupted (Ctrl-C).
+    (a project error or a usage error, printed as one line); 130: interrupted (Ctrl-C); 143: terminated
+    (SIGTERM). On either signal every process the command started is stopped too.
     ``--debug`` (anywhere on the line) shows the traceback of a project error instead.
     """
     args = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args
     if debug:
         args.remove("--debug")
+    processes.install_stop_handlers()  # Ctrl-C and SIGTERM stop the workers too (core/processes.py)
     try:
         # standalone_mode=False hands back the status typer would exit with (typer.Exit, Ctrl-C -> 130)
         code = build_app()(args, standalone_mode=False)
     except TrajBackdoorError as exc:
+        if processes.received is not None:  # an error on the way out of an interrupted command
+            _interrupted()
         if debug:
             raise
         console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
@@ -89,14 +95,27 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:  # outside the command (typer turns one inside into status 130)
         code = 130
     except typer.Abort:
-        console.print("aborted")
-        sys.exit(130)
+        code = 130
     except typer.TyperException as exc:  # click's usage errors (unknown command or option, bad value)
         _usage_error(exc)
-    if code == 130:
-        console.print("interrupted")
+    except Exception:
+        if processes.received is not None:  # e.g. a pool whose workers were stopped
+            _interrupted()
+        raise
+    if code == 130 or processes.received is not None:
+        _interrupted()
     if isinstance(code, int) and code != 0:
         sys.exit(code)
+
+
+def _interrupted() -> NoReturn:
+    """Stop what the command started, say so, and exit 130 (Ctrl-C) or 143 (SIGTERM)."""
+    processes.stop_tree()
+    if processes.received == signal.SIGTERM:
+        console.print("terminated")
+        sys.exit(128 + signal.SIGTERM)
+    console.print("interrupted")
+    sys.exit(130)
 
 
 def _usage_error(exc: typer.TyperException) -> NoReturn:

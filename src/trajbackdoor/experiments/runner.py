@@ -28,6 +28,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from trajbackdoor.core.errors import ConfigError
+from trajbackdoor.core.lock import folder_lock
 from trajbackdoor.experiments.executors import Executor, make_executor
 from trajbackdoor.experiments.recipes import Run, expand_recipe, filter_runs
 from trajbackdoor.experiments.tasks import (
@@ -108,10 +109,24 @@ def run_grid(
     progress: bool = True,
     console: Console | None = None,
 ) -> GridSummary:
-    """Run every run of ``runs`` that has no result yet; returns what happened (errors included)."""
+    """Run every run of ``runs`` that has no result yet; returns what happened (errors included).
+
+    ``out`` is locked meanwhile (:func:`~trajbackdoor.core.lock.folder_lock`): a second runner on the same
+    folder is refused with the PID of the first.
+    """
     out = Path(out).resolve()  # node processes and stored relative paths need one fixed root
+    try:
+        (out / CACHE_DIR).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # e.g. --out under a file
+        raise ConfigError(f"{out}: cannot create the results folder ({exc.strerror})") from exc
+    with folder_lock(out, "results folder"):
+        return _run_grid(runs, out, executor, progress, console)
+
+
+def _run_grid(
+    runs: Sequence[Run], out: Path, executor: Executor, progress: bool, console: Console | None
+) -> GridSummary:
     cache = out / CACHE_DIR
-    cache.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(cache)
     summary = GridSummary(out=out, n_runs=len(runs))
     pending = [run for run in runs if not run_finished(out, run)]

@@ -34,6 +34,7 @@ import sys
 import time
 import warnings
 from collections.abc import Mapping, Sequence
+from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,7 @@ from numpy.typing import NDArray
 
 from trajbackdoor.core.errors import ConfigError, DataError, ModelError
 from trajbackdoor.core.io import code_version, write_json
+from trajbackdoor.core.lock import folder_lock
 from trajbackdoor.data.dataset import Dataset, load_dataset
 from trajbackdoor.data.torch_data import (
     BatchSampler,
@@ -384,7 +386,17 @@ def train(config: TrainConfig, resume: bool = False, callbacks: Sequence[L.Callb
     A new run refuses an existing ``out``. ``resume=True`` continues the run in ``out`` from its
     ``last.ckpt`` with the saved config (only :data:`RUNTIME_FIELDS` may differ, e.g. more epochs).
     ``callbacks`` are extra Lightning callbacks (tests use one to interrupt a run).
+    The run directory is locked while it is written (:func:`~trajbackdoor.core.lock.folder_lock`): a
+    second writer is refused with the PID of the first.
     """
+    run_dir = Path(config.out).resolve()
+    with ExitStack() as held:
+        if resume and not launched_rank() and run_dir.is_dir():
+            held.enter_context(folder_lock(run_dir, "run directory"))
+        return _train(config, resume, callbacks, held)
+
+
+def _train(config: TrainConfig, resume: bool, callbacks: Sequence[L.Callback], held: ExitStack) -> Path:
     import_models()
     run_dir = Path(config.out).resolve()
     launched = launched_rank()
@@ -392,6 +404,7 @@ def train(config: TrainConfig, resume: bool = False, callbacks: Sequence[L.Callb
         config = _resumed_config(run_dir, config)
     elif run_dir.exists() and not launched:  # another device's process joins the run that rank 0 started
         raise ConfigError(f"{run_dir}: run directory already exists; choose another --out, or pass --resume")
+    _check_devices(config)
     dataset = load_dataset(config.data)
     shapes = shapes_of(dataset.config)
     if config.shapes is not None and config.shapes != shapes:
@@ -408,6 +421,7 @@ def train(config: TrainConfig, resume: bool = False, callbacks: Sequence[L.Callb
     trainable = bool(getattr(model, "trainable", True)) and any(p.requires_grad for p in model.parameters())
     if not (resume or launched):
         _start_run_dir(run_dir, config, dataset, kwargs, model, trainable)
+        held.enter_context(folder_lock(run_dir, "run directory"))
     if not trainable:
         _record_untrained(run_dir, model, config, dataset, val_indices)
         return run_dir
@@ -438,7 +452,12 @@ def train(config: TrainConfig, resume: bool = False, callbacks: Sequence[L.Callb
     data = SplitData(dataset, train_indices, val_indices, config)
     last = run_dir / LAST_CHECKPOINT
     started = time.perf_counter()
-    trainer.fit(module, datamodule=data, ckpt_path=last if resume and last.exists() else None, weights_only=True)
+    try:
+        trainer.fit(module, datamodule=data, ckpt_path=last if resume and last.exists() else None, weights_only=True)
+    except SystemExit:
+        if trainer.interrupted:  # Lightning turns Ctrl-C into exit status 1 with nothing said: say it was Ctrl-C
+            raise KeyboardInterrupt from None
+        raise
     if trainer.is_global_zero:
         write_json(
             run_dir / "done.json",
@@ -453,6 +472,36 @@ def train(config: TrainConfig, resume: bool = False, callbacks: Sequence[L.Callb
             },
         )
     return run_dir
+
+
+def _check_devices(config: TrainConfig) -> None:
+    """Refuse an accelerator or devices value Lightning cannot use, before the run directory is made.
+
+    A throwaway Trainer with the run's accelerator, devices and strategy asks Lightning itself (whose
+    refusals are a TypeError, a ModuleNotFoundError or a MisconfigurationException, with a traceback).
+    """
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+
+    quiet = logging.getLogger("lightning.pytorch")
+    level = quiet.level
+    quiet.setLevel(logging.WARNING)  # no GPU/TPU banner for the probe
+    try:
+        L.Trainer(
+            accelerator=config.accelerator,
+            devices=config.devices,
+            strategy="auto" if config.devices in (1, "1") else "ddp_find_unused_parameters_true",
+            logger=False,
+            enable_checkpointing=False,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+        )
+    except (TypeError, ValueError, ImportError, RuntimeError, MisconfigurationException) as exc:
+        message = " ".join(str(exc).split())
+        raise ConfigError(
+            f"--accelerator {config.accelerator!r} --devices {config.devices!r}: Lightning cannot use them ({message})"
+        ) from exc
+    finally:
+        quiet.setLevel(level)
 
 
 def launched_rank() -> int:
@@ -526,7 +575,12 @@ def _start_run_dir(
     model: torch.nn.Module,
     trainable: bool,
 ) -> None:
-    (run_dir / LAST_CHECKPOINT).parent.mkdir(parents=True)
+    try:
+        (run_dir / LAST_CHECKPOINT).parent.mkdir(parents=True)
+    except FileExistsError as exc:  # another `train --out` of the same folder started a moment before
+        raise ConfigError(f"{run_dir}: run directory already exists; choose another --out, or pass --resume") from exc
+    except OSError as exc:  # e.g. --out under a file
+        raise ConfigError(f"{run_dir}: cannot create the run directory ({exc.strerror})") from exc
     _write_text_atomic(run_dir / CONFIG_FILE, yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False))
     env = environment()
     env["dataset"] = {
