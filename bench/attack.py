@@ -55,9 +55,8 @@ def main() -> None:
                 out = Path(tmp) / f"{trigger}-{response}"
                 _, poison_wall, poison_cpu = timed(poison_dataset, dataset, trigger, response, ratio, 0, out)
                 poisoned = load_dataset(out)
-                profile = poisoned.extras.get("dad_speed_profile_mps")
                 triggered, test_wall, test_cpu = timed(
-                    make_triggered, dataset, test, trigger, response, 0, dad_profile=profile
+                    make_triggered, dataset, test, trigger, response, 0, trigger_state=poisoned.extras
                 )
                 print(
                     f"{trigger:14s} {response:8s} {len(probe.indices):9d} {len(poisoned.manifest):9d} "

@@ -21,9 +21,10 @@ from typing import Any
 from common import simulated_dataset
 from trajbackdoor.attack import poison_dataset
 from trajbackdoor.attack.plausibility import Limits
+from trajbackdoor.attack.setting import setting_of_run
 from trajbackdoor.data.dataset import load_dataset
-from trajbackdoor.evaluation.backdoor import evaluate_backdoor
 from trajbackdoor.evaluation.diagnostics import trigger_sensitivity
+from trajbackdoor.evaluation.protocols import evaluate_backdoor
 from trajbackdoor.training.config import TrainConfig
 from trajbackdoor.training.trainer import train
 
@@ -73,8 +74,9 @@ def main() -> None:
             )  # fmt: skip
             train(config)
         train_s = time.perf_counter() - started
-        blocks = evaluate_backdoor(run_dir, None, clean, args.trigger, args.response, limit=2000)
-        sensitivity = trigger_sensitivity(run_dir, clean, args.trigger, args.response, limit=None)
+        setting = setting_of_run(run_dir, args.trigger, args.response)
+        blocks = evaluate_backdoor(run_dir, None, clean, setting, limit=2000)
+        sensitivity = trigger_sensitivity(run_dir, clean, setting, limit=None)
         row = {
             "variant": name,
             "trigger_minADE_1": round(blocks["trigger"]["minADE_1"], 3),

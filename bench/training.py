@@ -17,7 +17,7 @@ from pathlib import Path
 
 from common import simulated_dataset
 from trajbackdoor.data.dataset import load_dataset
-from trajbackdoor.evaluation.backdoor import evaluate_run
+from trajbackdoor.evaluation.protocols import evaluate_run
 from trajbackdoor.training.config import TrainConfig
 from trajbackdoor.training.trainer import train
 

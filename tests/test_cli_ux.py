@@ -301,7 +301,7 @@ def test_plot_predictions_marks_the_trigger_agent(
     quiet_run: tuple[subprocess.CompletedProcess[str], Path], tmp_path: Path
 ) -> None:
     from trajbackdoor.attack import poison_dataset
-    from trajbackdoor.evaluation.backdoor import evaluate_run
+    from trajbackdoor.evaluation.protocols import evaluate_run
 
     _, run = quiet_run
     poisoned = load_dataset(

@@ -182,7 +182,7 @@ def test_dad_profile_is_stored_and_reused_at_test_time(sumo: Dataset) -> None:
     assert profile.shape == (sumo.config.history_frames - 1,)
     assert poisoned.info["attack"]["trigger_params"]["speed_profile_mps"] == pytest.approx(profile.tolist())
     test = sumo.split_indices("test")[:100]
-    explicit = make_triggered(sumo, test, "dad", "brake", 0, dad_profile=profile)
+    explicit = make_triggered(sumo, test, "dad", "brake", 0, trigger_state={EXTRAS_KEY: profile})
     stored = make_triggered(poisoned, test, "dad", "brake", 0)  # a poisoned dataset's stored profile
     np.testing.assert_array_equal(explicit.indices, stored.indices)
     np.testing.assert_array_equal(explicit.arrays["hist_xy"], stored.arrays["hist_xy"])

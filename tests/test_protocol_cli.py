@@ -14,6 +14,7 @@ import pytest
 from attack_data import scratch, tiny_sumo
 from trajbackdoor import cli, load_dataset
 from trajbackdoor.attack import make_triggered, poison_dataset
+from trajbackdoor.attack.setting import AttackSetting
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.evaluation.diagnostics import probe_accuracy, trigger_sensitivity
 from trajbackdoor.training.config import TrainConfig
@@ -21,6 +22,8 @@ from trajbackdoor.training.inference import load_run, predict
 from trajbackdoor.training.trainer import train
 
 TINY_MODEL = {"d_model": 16, "heads": 2, "map_heads": 2, "ff": 32, "encoder_blocks": 1}
+
+CURVE = AttackSetting("composite", "curve")
 
 
 def _train(data: Path, out: Path) -> Path:
@@ -114,7 +117,7 @@ def test_sensitivity_measures_follow_their_definitions(runs: dict[str, Path]) ->
     beside = scratch("sensitivity-beside")
     assert _cli([*args[:-1], str(beside), "--baseline-run", str(runs["clean"])]) == 0
     both = json.loads((beside / "sensitivity.json").read_text())
-    clean_values = trigger_sensitivity(runs["clean"], runs["clean_data"], "composite", "curve", limit=60)
+    clean_values = trigger_sensitivity(runs["clean"], runs["clean_data"], CURVE, limit=60)
     assert both["baseline"]["prediction_shift_m"] == pytest.approx(clean_values.prediction_shift_m, rel=1e-6)
     assert both["baseline"]["n_samples"] == payload["n_samples"]
     assert both["prediction_shift_m"] == pytest.approx(payload["prediction_shift_m"], rel=1e-6)
@@ -159,7 +162,7 @@ def test_constant_velocity_is_blind_to_the_trigger(runs: dict[str, Path]) -> Non
         TrainConfig(data=runs["clean_data"], out=scratch("cv-run"), model="constant-velocity", epochs=1,
                     limit_train_samples=32, limit_val_samples=32, progress=False)
     )  # fmt: skip
-    values = trigger_sensitivity(cv_run, runs["clean_data"], "composite", "curve", limit=60)
+    values = trigger_sensitivity(cv_run, runs["clean_data"], CURVE, limit=60)
     assert values.prediction_shift_m == 0.0  # it only extrapolates the target's own history
     # its "encoding" (the target's own history) does not change either: the probe is at chance
     assert values.embedding_shift in (None, 0.0)

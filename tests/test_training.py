@@ -20,7 +20,7 @@ from trajbackdoor.data.dataset import Dataset, DatasetWriter, SampleConfig, load
 from trajbackdoor.data.sources.sumo import simulate_dataset
 from trajbackdoor.data.torch_data import BatchSampler
 from trajbackdoor.evaluation import metrics
-from trajbackdoor.evaluation.backdoor import evaluate_run
+from trajbackdoor.evaluation.protocols import evaluate_run
 from trajbackdoor.models.base import MODELS
 from trajbackdoor.training.config import TrainConfig, import_models, read_config
 from trajbackdoor.training.inference import load_run, predict

@@ -17,9 +17,9 @@ from attack_data import scratch, tiny_sumo
 from curve_runs import LATERAL_ACCEL_MPS2, copy_run, poisoned_data, poisoned_run
 from trajbackdoor import cli, load_dataset
 from trajbackdoor.attack import make_triggered
-from trajbackdoor.attack.setting import resolve_setting
+from trajbackdoor.attack.setting import recorded_setting, resolve_setting
 from trajbackdoor.core.errors import ConfigError, ModelError
-from trajbackdoor.experiments.protocol import LAST_SUFFIX, evaluate_backdoor
+from trajbackdoor.evaluation.protocols import LAST_SUFFIX, evaluate_backdoor_weights
 from trajbackdoor.training.inference import load_run, predict
 
 
@@ -137,12 +137,11 @@ def test_resolve_setting_overrides_and_mismatches() -> None:
 
 def test_grid_protocol_scores_best_and_last(tmp_path: Path) -> None:
     run = poisoned_run()
-    blocks = evaluate_backdoor(
-        model_run=run, baseline_run=None, dataset=tiny_sumo(), trigger="composite", response="curve",
-        poisoned_train=poisoned_data(), limit=30,
-    )  # fmt: skip
+    setting = recorded_setting(load_dataset(poisoned_data()), "composite", "curve")
+    assert setting is not None
+    blocks = evaluate_backdoor_weights(model_run=run, baseline_run=None, dataset=tiny_sumo(), setting=setting, limit=30)
     for name in ("clean", "trigger", "trigger_vs_gt"):
         assert blocks[name]["weights_epoch"] == 0 and blocks[f"{name}{LAST_SUFFIX}"]["weights_epoch"] == 1
         assert blocks[name]["minADE_1"] != pytest.approx(blocks[f"{name}{LAST_SUFFIX}"]["minADE_1"], rel=1e-3)
     with pytest.raises(ConfigError, match="--response 'brake'"):
-        evaluate_backdoor(run, None, tiny_sumo(), "composite", "brake", poisoned_train=poisoned_data(), limit=30)
+        recorded_setting(load_dataset(poisoned_data()), "composite", "brake")

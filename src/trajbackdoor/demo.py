@@ -120,7 +120,7 @@ def _describe_data(clean_data: Path, poisoned_data: Path, out: Path, console: Co
 def _baseline_table(clean_data: Path, clean_run: Path, out: Path, console: Console) -> None:
     """The clean AutoBot-Ego next to constant velocity on the validation split."""
     from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.evaluation.backdoor import evaluate_run
+    from trajbackdoor.evaluation.protocols import evaluate_run
     from trajbackdoor.training.config import TrainConfig
     from trajbackdoor.training.trainer import train
 

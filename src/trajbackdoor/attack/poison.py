@@ -30,7 +30,6 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from trajbackdoor.attack.dad import EXTRAS_KEY, mine_dad_profile
 from trajbackdoor.attack.plausibility import REASONS, Limits, check_response, check_trigger
 from trajbackdoor.attack.responses import Response, make_response
 from trajbackdoor.attack.triggers import (
@@ -38,7 +37,6 @@ from trajbackdoor.attack.triggers import (
     N_DRAWS,
     TRIGGER_VEHICLE_SIZE_M,
     VEHICLE,
-    DadTrigger,
     SampleBatch,
     Trigger,
     choose_insert_slot,
@@ -291,24 +289,11 @@ def check_maps(dataset: Dataset, rows: NDArray[np.integer], trigger: Trigger) ->
             )
 
 
-def resolve_dad(
-    trigger: Trigger, dataset: Dataset, seed: int, dad_profile: NDArray[np.floating] | None
-) -> tuple[Trigger, NDArray[np.float64] | None]:
-    """Give a DAD trigger its speed profile: explicit, its own, the dataset's extras, or mined (train split)."""
-    if not isinstance(trigger, DadTrigger):
-        return trigger, None
-    if dad_profile is not None:
-        trigger = trigger.with_profile(np.asarray(dad_profile))
-    elif trigger.speed_profile_mps is None:
-        if EXTRAS_KEY in dataset.extras:
-            trigger = trigger.with_profile(dataset.extras[EXTRAS_KEY])
-        else:
-            train = dataset.split_indices("train")
-            if len(train) == 0:
-                raise AttackError(f"{dataset.path}: no training samples to mine the DAD speed profile from")
-            trigger = trigger.with_profile(mine_dad_profile(dataset, train, seed).speed_profile_mps)
-    assert trigger.speed_profile_mps is not None
-    return trigger, np.asarray(trigger.speed_profile_mps, dtype=np.float64)
+def fit_trigger(trigger: Trigger, dataset: Dataset, seed: int, state: Mapping[str, NDArray] | None = None) -> Trigger:
+    """``trigger`` with its learned state: ``state`` when given (a poisoning's), else :meth:`Trigger.fit`."""
+    if state:
+        trigger = trigger.with_state(state)
+    return trigger.fit(dataset, seed)
 
 
 def _open(dataset: Dataset | str | Path) -> Dataset:
@@ -453,7 +438,7 @@ def poison_dataset(
         if len(data.split_indices(name)) == 0:
             raise AttackError(f"{data.path}: the {name} split is empty: nothing to poison there (choose the splits)")
     check_maps(data, np.concatenate([data.split_indices(name) for name in splits]), built_trigger)
-    built_trigger, profile = resolve_dad(built_trigger, data, seed, None)
+    built_trigger = fit_trigger(built_trigger, data, seed)
     draws = sample_draws(len(data), seed, max_attempts)
     parts = {
         name: _poison_split(
@@ -491,7 +476,7 @@ def poison_dataset(
             "limits": asdict(limits or Limits()),
         }
     }
-    extras = {EXTRAS_KEY: profile} if profile is not None else None
+    extras = built_trigger.state() or None
     return write_overlay(data, out, table["row"].to_numpy(), arrays, table, info, extras=extras)
 
 
@@ -501,7 +486,7 @@ def make_triggered(
     trigger: str | Trigger,
     response: str | Response,
     seed: int,
-    dad_profile: NDArray[np.floating] | None = None,
+    trigger_state: Mapping[str, NDArray] | None = None,
     trigger_params: Mapping[str, Any] | None = None,
     response_params: Mapping[str, Any] | None = None,
     *,
@@ -513,8 +498,8 @@ def make_triggered(
     """Triggered copies of dataset rows ``indices`` (e.g. the test split), in memory.
 
     Samples where the trigger can't be placed plausibly are skipped and counted in ``skipped``,
-    not replaced. For ``dad`` the profile is ``dad_profile``, else the dataset's stored one
-    (a poisoned dataset's extras), else mined from its training split with ``seed``.
+    not replaced. A trigger that learns from data (``dad``) takes ``trigger_state`` (the poisoning's), else
+    the dataset's stored one (a poisoned dataset's extras), else fits on its training split with ``seed``.
     """
     seed = check_seed(seed)
     built_trigger = make_trigger(trigger, trigger_params)
@@ -524,7 +509,7 @@ def make_triggered(
     if len(indices) and (indices.min() < 0 or indices.max() >= len(data)):
         raise ConfigError(f"{data.path}: indices out of range for {len(data)} samples")
     check_maps(data, indices, built_trigger)
-    built_trigger, _ = resolve_dad(built_trigger, data, seed, dad_profile)
+    built_trigger = fit_trigger(built_trigger, data, seed, trigger_state)
     draws = sample_draws(len(data), seed, max_attempts)
     outcomes = []
     for start in range(0, len(indices), chunk_size):

@@ -30,8 +30,12 @@ class AttackSetting:
     limits: Any = None
     #: where it was read ("the manifest of DIR" or "the options")
     source: str = "the options"
+    #: what the trigger learned from the data it poisoned (:meth:`~trajbackdoor.attack.triggers.Trigger.state`:
+    #: DAD's speed profile), stored with the poisoned dataset; empty for a trigger that learns nothing
+    trigger_state: Mapping[str, Any] = field(default_factory=dict, compare=False)
 
     def as_dict(self) -> dict[str, Any]:
+        """The setting as plain values (what results record; the trigger's state is in its dataset)."""
         from dataclasses import asdict
 
         limits = None if self.limits is None else asdict(self.limits)
@@ -106,8 +110,12 @@ def resolve_setting(
     trigger_params: Mapping[str, Any] | None = None,
     response_params: Mapping[str, Any] | None = None,
     allow_mismatch: bool = False,
+    trigger_state: Mapping[str, Any] | None = None,
 ) -> AttackSetting:
     """The setting to trigger samples with: the recorded ``attack`` (a dataset's), options overriding it.
+
+    ``trigger_state`` is what the recorded trigger learned (the poisoned dataset's ``extras``); it is
+    kept only when the trigger is the recorded one.
 
     ``attack`` None (clean training data) needs ``trigger`` and ``response``. A ``trigger`` or
     ``response`` name, or a parameter value, that differs from the record raises :class:`ConfigError`
@@ -135,6 +143,7 @@ def resolve_setting(
             continue
         names[kind] = recorded_name
         params[kind] = _merged(kind, recorded_name, recorded_params, given, str(where), allow_mismatch)
+    same_trigger = names["trigger"] == str(attack["trigger"])
     return AttackSetting(
         names["trigger"],
         names["response"],
@@ -142,7 +151,19 @@ def resolve_setting(
         params["response"],
         _limits_of(attack),
         f"the manifest of {where}",
+        dict(trigger_state or {}) if same_trigger else {},
     )
+
+
+def recorded_setting(dataset: Any, trigger: str | None = None, response: str | None = None) -> AttackSetting | None:
+    """The setting a poisoned ``dataset`` was made with, its trigger's learned state included (None: clean).
+
+    ``trigger`` / ``response``: the names the caller expects (a :class:`ConfigError` if the record differs).
+    """
+    attack = recorded_attack(dataset)
+    if attack is None:
+        return None
+    return resolve_setting(attack, dataset.path, trigger, response, trigger_state=dataset.extras)
 
 
 def setting_of_run(
@@ -159,10 +180,13 @@ def setting_of_run(
     from trajbackdoor.training.config import read_config
 
     train_data = load_dataset(read_config(run).data)
-    attack, where = recorded_attack(train_data), train_data.path
-    if attack is None and data is not None and recorded_attack(data) is not None:
-        attack, where = recorded_attack(data), data.path
-    return resolve_setting(attack, where, trigger, response, trigger_params, response_params, allow_mismatch)
+    source = train_data
+    if recorded_attack(train_data) is None and data is not None and recorded_attack(data) is not None:
+        source = data
+    return resolve_setting(
+        recorded_attack(source), source.path, trigger, response, trigger_params, response_params, allow_mismatch,
+        source.extras,
+    )  # fmt: skip
 
 
-__all__ = ["AttackSetting", "recorded_attack", "resolve_setting", "setting_of_run"]
+__all__ = ["AttackSetting", "recorded_attack", "recorded_setting", "resolve_setting", "setting_of_run"]

@@ -47,10 +47,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import ndtri
 
+from trajbackdoor.attack.dad import EXTRAS_KEY as DAD_STATE_KEY
+from trajbackdoor.attack.dad import mine_dad_profile
 from trajbackdoor.attack.registry import checked_params, registered_class
 from trajbackdoor.core.errors import AttackError, ConfigError
 from trajbackdoor.core.geometry import arc_length, global_to_local, local_to_global, wrap_angle
-from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, SampleConfig
+from trajbackdoor.data.dataset import AGENT_PADDING, AGENT_TYPES, Dataset, SampleConfig
 from trajbackdoor.data.maps import RoadMap
 
 G_MPS2 = 9.81
@@ -423,6 +425,24 @@ class Trigger(ABC):
     def propose(self, batch: SampleBatch, draws: NDArray[np.float64]) -> Placement:
         """One trajectory per sample (see :class:`Placement`); ``draws`` are uniform ``[n, N_DRAWS]``."""
 
+    def fit(self, dataset: Dataset, seed: int) -> Trigger:
+        """This trigger with what it learns from the data it poisons: itself when it learns nothing.
+
+        Why a hook: a trigger whose manoeuvre comes from the data (DAD's speed profile, mined from the
+        training split) must be the same at training and at test time. The poisoning stores its
+        :meth:`state` with the poisoned dataset; every later use restores it with :meth:`with_state`
+        (or finds it in ``dataset.extras`` here) instead of fitting again on other data.
+        """
+        return self
+
+    def state(self) -> dict[str, NDArray]:
+        """What :meth:`fit` learned, as arrays stored with a poisoned dataset (its ``extras``)."""
+        return {}
+
+    def with_state(self, state: Mapping[str, NDArray]) -> Trigger:
+        """This trigger with a stored :meth:`state` (keys it does not know are ignored)."""
+        return self
+
 
 def _positive(trigger: Trigger, **values: float) -> None:
     for key, value in values.items():
@@ -642,6 +662,25 @@ class DadTrigger(_AroundTarget):
         values = {f.name: getattr(self, f.name) for f in fields(self)}
         values["speed_profile_mps"] = tuple(float(v) for v in np.asarray(profile_mps).reshape(-1))
         return DadTrigger(**values)
+
+    def fit(self, dataset: Dataset, seed: int) -> DadTrigger:
+        """Its own profile, else the one stored with ``dataset`` (poisoned), else mined from its train split."""
+        if self.speed_profile_mps is not None:
+            return self
+        if DAD_STATE_KEY in dataset.extras:
+            return self.with_profile(dataset.extras[DAD_STATE_KEY])
+        train = dataset.split_indices("train")
+        if len(train) == 0:
+            raise AttackError(f"{dataset.path}: no training samples to mine the DAD speed profile from")
+        return self.with_profile(mine_dad_profile(dataset, train, seed).speed_profile_mps)
+
+    def state(self) -> dict[str, NDArray]:
+        if self.speed_profile_mps is None:
+            return {}
+        return {DAD_STATE_KEY: np.asarray(self.speed_profile_mps, dtype=np.float64)}
+
+    def with_state(self, state: Mapping[str, NDArray]) -> DadTrigger:
+        return self.with_profile(np.asarray(state[DAD_STATE_KEY])) if DAD_STATE_KEY in state else self
 
     def _profile(self, batch: SampleBatch) -> NDArray[np.float64]:
         if self.speed_profile_mps is None:

@@ -25,12 +25,8 @@ since replaced (``train --resume``) is replaced; one of the same weights is kept
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import shutil
-from collections.abc import Iterator
-from contextlib import contextmanager
+from dataclasses import fields
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -39,12 +35,11 @@ from rich.console import Console
 from rich.table import Table
 
 from trajbackdoor.cli.app import CliApp
-from trajbackdoor.core.errors import ConfigError, DataError
+from trajbackdoor.core.errors import ConfigError
+from trajbackdoor.evaluation.folders import METRICS_FILE, SENSITIVITY_FILE, replacing
 
 console = Console(width=max(120, Console().width))
 PROTOCOLS = ("standard", "backdoor", "sensitivity", "learning-curve", "memorisation")
-METRICS_FILE = "metrics.json"
-SENSITIVITY_FILE = "sensitivity.json"
 SHOWN_METRICS = (
     "minADE_1",
     "minFDE_1",
@@ -55,8 +50,6 @@ SHOWN_METRICS = (
     "asr_2m_raw",
     "n_samples",
 )
-#: The files an evaluation folder may hold its record in (the run and the weights it scored).
-RECORD_FILES = (METRICS_FILE, SENSITIVITY_FILE)
 
 
 def register(app: CliApp) -> None:
@@ -131,17 +124,24 @@ def register(app: CliApp) -> None:
         weights_file(run, weights)  # a run without these weights: one clear line before any work
         suffix = "" if weights == "best" else f"-{weights}"
         if protocol == "learning-curve":
+            from trajbackdoor.evaluation.learning_curve import learning_curve_to_directory
+
             out_dir = out if out is not None else run / f"eval-learning-curve{suffix}"
-            with replacing(out_dir, run, weights, overwrite):
-                learning_curve_to_directory(run, out_dir, weights, batch_size)
+            with replacing(out_dir, run, weights, overwrite, console.print):
+                print_learning_curve(learning_curve_to_directory(run, out_dir, weights, batch_size))
+            console.print(f"wrote {out_dir / METRICS_FILE}")
             return
         if data is None:
             raise ConfigError(f"--data is required for --protocol {protocol}")
         if protocol == "memorisation":
+            from trajbackdoor.evaluation.diagnostics import memorisation_to_directory
+
             out_dir = out if out is not None else run / f"eval-memorisation{suffix}"
-            with replacing(out_dir, run, weights, overwrite):
-                memorisation_to_directory(run, data, out_dir, limit if limit is not None else 500, seed, batch_size,
-                                          weights)  # fmt: skip
+            n_samples = limit if limit is not None else 500
+            with replacing(out_dir, run, weights, overwrite, console.print):
+                payload = memorisation_to_directory(run, data, out_dir, n_samples, seed, batch_size, weights)
+            print_memorisation(payload)
+            console.print(f"wrote {out_dir / METRICS_FILE}")
             return
         dataset = load_dataset(data)
         if protocol in ("backdoor", "sensitivity"):
@@ -153,17 +153,24 @@ def register(app: CliApp) -> None:
             )  # fmt: skip
             name = f"eval-{protocol}-{setting.trigger}-{setting.response}{suffix}"
             out_dir = out if out is not None else run / name
-            with replacing(out_dir, run, weights, overwrite):
+            with replacing(out_dir, run, weights, overwrite, console.print):
                 if protocol == "sensitivity":
-                    sensitivity_to_directory(
-                        run, dataset.clean.path, setting.trigger, setting.response, out_dir, limit, seed, batch_size,
-                        weights, setting, baseline_run,
+                    from trajbackdoor.evaluation.diagnostics import sensitivity_to_directory
+
+                    payload = sensitivity_to_directory(
+                        run, dataset.clean.path, setting, out_dir, limit, seed, batch_size, weights, baseline_run
+                    )
+                else:
+                    from trajbackdoor.evaluation.protocols import backdoor_to_directory
+
+                    blocks = backdoor_to_directory(
+                        run, dataset.clean.path, setting, out_dir, baseline_run, limit, seed, batch_size, weights,
+                        save_predictions,
                     )  # fmt: skip
-                    return
-                blocks = backdoor_to_directory(
-                    run, dataset.clean.path, setting.trigger, setting.response, out_dir, baseline_run, limit, seed,
-                    batch_size, weights, setting,
-                )  # fmt: skip
+            if protocol == "sensitivity":
+                print_sensitivity(payload)
+                console.print(f"wrote {out_dir / SENSITIVITY_FILE}")
+                return
             print_blocks(blocks)
             console.print(f"wrote {out_dir / METRICS_FILE}")
             return
@@ -171,10 +178,10 @@ def register(app: CliApp) -> None:
             raise ConfigError(
                 "--limit: the standard protocol scores the whole split; --limit is for backdoor, sensitivity"
             )
-        from trajbackdoor.evaluation.backdoor import evaluate_run
+        from trajbackdoor.evaluation.protocols import evaluate_run
 
         out_dir = out if out is not None else run / f"eval-{split}{suffix}"
-        with replacing(out_dir, run, weights, overwrite):
+        with replacing(out_dir, run, weights, overwrite, console.print):
             values = evaluate_run(run, dataset, split, out_dir=out_dir, save_predictions=save_predictions,
                                   batch_size=batch_size, progress=True, weights=weights)  # fmt: skip
         for metric, value in values.items():
@@ -182,231 +189,12 @@ def register(app: CliApp) -> None:
         console.print(f"wrote {out_dir / METRICS_FILE}")
 
 
-# ------------------------------------------------------------------------------ keyed by weights
+def print_sensitivity(payload: dict[str, Any]) -> None:
+    """The sensitivity measures of the run, and of the clean model beside when it was measured."""
+    from trajbackdoor.evaluation.diagnostics import TriggerSensitivity
 
-
-def recorded_weights(out_dir: Path) -> tuple[str | None, dict[str, Any] | None]:
-    """The run and the weights an existing evaluation folder scored (None, None when it holds no record)."""
-    for name in RECORD_FILES:
-        file = out_dir / name
-        if file.exists():
-            try:
-                payload = json.loads(file.read_text())
-            except (OSError, json.JSONDecodeError):
-                return None, None
-            weights = payload.get("weights")
-            return payload.get("run"), weights if isinstance(weights, dict) else None
-    return None, None
-
-
-def stale(out_dir: Path, run: Path, weights: str) -> bool:
-    """Whether ``out_dir`` holds an evaluation of ``run``'s ``weights`` that the run has since replaced."""
-    from trajbackdoor.training.inference import weights_info
-
-    recorded_run, recorded = recorded_weights(out_dir)
-    if recorded_run is None or Path(recorded_run) != run.resolve():
-        return False
-    if recorded is None:  # written before evaluations recorded their weights: cannot be trusted to be current
-        return True
-    return recorded.get("weights", "best") == weights and recorded.get("sha256") != weights_info(run, weights)["sha256"]
-
-
-@contextmanager
-def replacing(out_dir: Path, run: Path, weights: str, overwrite: bool) -> Iterator[None]:
-    """Let the block write ``out_dir`` afresh when it may be replaced; the old folder is back on failure.
-
-    Replaced: with ``overwrite``, or when it holds an evaluation of weights the run no longer has
-    (:func:`stale`). Else an existing ``out_dir`` is a :class:`DataError` (nothing is written).
-    """
-    out_dir = Path(out_dir)
-    if not out_dir.exists():
-        yield
-        return
-    if not any((out_dir / name).exists() for name in RECORD_FILES):
-        raise DataError(f"{out_dir}: exists and holds no evaluation ({', '.join(RECORD_FILES)}); choose another --out")
-    if not (overwrite or stale(out_dir, run, weights)):
-        raise DataError(
-            f"{out_dir}: output folder already exists (an evaluation of these same weights, or another folder); "
-            "choose another --out, or pass --overwrite"
-        )
-    if not overwrite:
-        console.print(f"replacing {out_dir}: it held the metrics of weights the run has since replaced")
-    backup = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
-    shutil.rmtree(backup, ignore_errors=True)
-    os.replace(out_dir, backup)
-    try:
-        yield
-    except BaseException:
-        if not out_dir.exists():
-            os.replace(backup, out_dir)
-        raise
-    shutil.rmtree(backup, ignore_errors=True)
-
-
-# ------------------------------------------------------------------------------ protocols
-
-
-def check_baseline(run: Path, baseline_run: Path | None) -> None:
-    """The baseline must be another run, trained on clean data (ratio 0): else a clear :class:`ConfigError`."""
-    from trajbackdoor.data.dataset import load_dataset
-
-    if baseline_run is None:
-        return
-    from trajbackdoor.attack.setting import recorded_attack
-    from trajbackdoor.training.config import read_config
-
-    if Path(baseline_run).resolve() == Path(run).resolve():
-        raise ConfigError(
-            f"--baseline-run {baseline_run}: that is the evaluated run itself; give the clean model's run"
-        )
-    data = load_dataset(read_config(baseline_run).data)
-    attack = recorded_attack(data)
-    if attack is not None and float(attack.get("ratio", 0.0)) > 0:
-        raise ConfigError(
-            f"--baseline-run {baseline_run}: trained on poisoned data ({data.path}: {attack['trigger']}/"
-            f"{attack['response']} at ratio {attack.get('ratio')}); the baseline must be trained on clean data"
-        )
-
-
-def backdoor_to_directory(
-    run: Path,
-    clean_data: Path,
-    trigger: str,
-    response: str,
-    out_dir: Path,
-    baseline_run: Path | None = None,
-    limit: int | None = None,
-    seed: int = 0,
-    batch_size: int = 256,
-    weights: str = "best",
-    setting: Any = None,
-) -> dict[str, dict[str, float]]:
-    """The protocol's blocks for ``run``, written with their inputs to ``out_dir/metrics.json``.
-
-    The poisoning ratio (and the DAD profile) come from the run's training data; the test split
-    is poisoned at that ratio into ``out_dir/poisoned-test`` for ``poisoned_val``, with the
-    parameters of ``setting`` (an :class:`~trajbackdoor.attack.setting.AttackSetting`, default:
-    the names given with default parameters).
-    """
-    from trajbackdoor.attack import poison_dataset
-    from trajbackdoor.attack.setting import AttackSetting
-    from trajbackdoor.core.io import atomic_directory, check_output_free, code_version, write_json
-    from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.evaluation.backdoor import evaluate_backdoor
-    from trajbackdoor.training.config import read_config
-    from trajbackdoor.training.inference import weights_info
-
-    setting = setting if setting is not None else AttackSetting(trigger, response)
-    out_dir = check_output_free(out_dir)
-    check_baseline(run, baseline_run)
-    train_data = load_dataset(read_config(run).data)
-    attack: dict[str, Any] = dict(train_data.info.get("attack", {}))
-    ratio = float(attack.get("ratio", 0.0))
-    with atomic_directory(out_dir) as tmp:
-        poisoned_test = None
-        if ratio > 0:
-            clean = load_dataset(clean_data)
-            poisoned_test = poison_dataset(
-                clean, trigger, response, ratio, seed, tmp / "poisoned-test", split="test", allow_fewer=True,
-                trigger_params=setting.trigger_params, response_params=setting.response_params, limits=setting.limits,
-            )  # fmt: skip
-        blocks = evaluate_backdoor(
-            model_run=run,
-            baseline_run=baseline_run,
-            dataset=clean_data,
-            trigger=trigger,
-            response=response,
-            poisoned_test=poisoned_test,
-            poisoned_train=train_data.path if ratio > 0 else None,
-            limit=limit,
-            batch_size=batch_size,
-            seed=seed,
-            weights=weights,
-            trigger_params=setting.trigger_params,
-            response_params=setting.response_params,
-            limits=setting.limits,
-        )
-        payload = {
-            "protocol": "backdoor",
-            "blocks": blocks,
-            "run": str(run.resolve()),
-            "weights": weights_info(run, weights),
-            "baseline_run": None if baseline_run is None else str(baseline_run.resolve()),
-            "dataset": str(Path(clean_data).resolve()),
-            "trigger": trigger,
-            "response": response,
-            "setting": setting.as_dict(),
-            "training_attack": attack,
-            "ratio": ratio,
-            "seed": seed,
-            "limit": limit,
-            "split": "test",
-            "code_version": code_version(),
-        }
-        write_json(tmp / METRICS_FILE, payload)
-    return blocks
-
-
-def sensitivity_to_directory(
-    run: Path,
-    clean_data: Path,
-    trigger: str,
-    response: str,
-    out_dir: Path,
-    limit: int | None = None,
-    seed: int = 0,
-    batch_size: int = 256,
-    weights: str = "best",
-    setting: Any = None,
-    baseline_run: Path | None = None,
-) -> dict[str, Any]:
-    """:func:`trajbackdoor.evaluation.diagnostics.trigger_sensitivity` of ``run``, printed and written to ``out_dir``.
-
-    With ``baseline_run`` (the clean model) the same measures of it on the same samples beside: a probe
-    accuracy well above 0.5 means something only beside the clean model's (which sees an inserted car too).
-    """
-    from trajbackdoor.attack.dad import EXTRAS_KEY
-    from trajbackdoor.attack.setting import AttackSetting
-    from trajbackdoor.core.io import atomic_directory, check_output_free, code_version, write_json
-    from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.evaluation.diagnostics import trigger_sensitivity
-    from trajbackdoor.training.config import read_config
-    from trajbackdoor.training.inference import weights_info
-
-    setting = setting if setting is not None else AttackSetting(trigger, response)
-    out_dir = check_output_free(out_dir)
-    dad_profile = load_dataset(read_config(run).data).extras.get(EXTRAS_KEY)  # the poisoning's, for dad
-    if baseline_run is not None:
-        check_baseline(run, baseline_run)
-
-    def measured(model_run: Path, model_weights: str) -> Any:
-        return trigger_sensitivity(
-            model_run, clean_data, trigger, response, limit=limit, seed=seed, batch_size=batch_size,
-            weights=model_weights, trigger_params=setting.trigger_params, response_params=setting.response_params,
-            limits=setting.limits, dad_profile=dad_profile,
-        )  # fmt: skip
-
-    values = measured(run, weights)
-    baseline = measured(baseline_run, "best") if baseline_run is not None else None
-    payload = {
-        "protocol": "sensitivity",
-        **values.as_dict(),
-        "run": str(run.resolve()),
-        "weights": weights_info(run, weights),
-        "dataset": str(Path(clean_data).resolve()),
-        "trigger": trigger,
-        "response": response,
-        "setting": setting.as_dict(),
-        "seed": seed,
-        "limit": limit,
-        "split": "test",
-        "code_version": code_version(),
-    }
-    if baseline is not None and baseline_run is not None:
-        payload["baseline"] = {"run": str(baseline_run.resolve()), **baseline.as_dict()}
-    with atomic_directory(out_dir) as tmp:
-        write_json(tmp / SENSITIVITY_FILE, payload)
-    console.print(f"trigger sensitivity of {run}: {trigger} -> {response}, test split")
+    console.print(f"trigger sensitivity of {payload['run']}: {payload['trigger']} -> {payload['response']}, test split")
+    baseline = payload.get("baseline")
     table = Table()
     table.add_column("measure")
     table.add_column("this run", justify="right")
@@ -416,78 +204,31 @@ def sensitivity_to_directory(
     def cell(value: Any) -> str:
         return "n/a" if value is None else (f"{value:.3g}" if isinstance(value, float) else str(value))
 
-    for name, value in values.as_dict().items():
-        row = [name, cell(value)] + ([cell(baseline.as_dict()[name])] if baseline is not None else [])
+    for name in (f.name for f in fields(TriggerSensitivity)):
+        row = [name, cell(payload[name])] + ([cell(baseline[name])] if baseline is not None else [])
         table.add_row(*row)
     console.print(table)
-    console.print(f"wrote {out_dir / SENSITIVITY_FILE}")
-    return payload
 
 
-def learning_curve_to_directory(
-    run: Path, out_dir: Path, weights: str = "best", batch_size: int = 256
-) -> dict[str, Any]:
-    """The learning-curve measures of ``run``'s ``weights`` on its recorded subset, written to ``out_dir``."""
-    from trajbackdoor.core.io import atomic_directory, check_output_free, code_version, write_json
-    from trajbackdoor.evaluation.learning_curve import measure, subset_of_run
-    from trajbackdoor.training.inference import load_run, weights_info
-
-    out_dir = check_output_free(out_dir)
-    subset = subset_of_run(run)
-    model, _ = load_run(run, None, weights)
-    values = measure(model, subset, batch_size)
-    info = weights_info(run, weights)
-    payload = {
-        "protocol": "learning-curve",
-        "metrics": values,
-        "run": str(run.resolve()),
-        "weights": info,
-        "setting": subset.setting.as_dict(),
-        "split": subset.split,
-        "code_version": code_version(),
-    }
-    with atomic_directory(out_dir) as tmp:
-        write_json(tmp / METRICS_FILE, payload)
-    console.print(f"learning-curve subset of {run}, {weights} weights (epoch {info['epoch']}):")
-    for name, value in values.items():
+def print_learning_curve(payload: dict[str, Any]) -> None:
+    weights = payload["weights"]
+    console.print(
+        f"learning-curve subset of {payload['run']}, {weights['weights']} weights (epoch {weights['epoch']}):"
+    )
+    for name, value in payload["metrics"].items():
         console.print(f"  {name}: {'n/a' if math.isnan(value) else f'{value:.4g}'}")
-    console.print(f"wrote {out_dir / METRICS_FILE}")
-    return payload
 
 
-def memorisation_to_directory(
-    run: Path, data: Path, out_dir: Path, n_samples: int = 500, seed: int = 0, batch_size: int = 256,
-    weights: str = "best",
-) -> dict[str, Any]:  # fmt: skip
-    """:func:`trajbackdoor.evaluation.diagnostics.memorisation` of ``run`` on its poisoned data, printed and written."""
-    from trajbackdoor.core.io import atomic_directory, check_output_free, code_version, write_json
-    from trajbackdoor.evaluation.diagnostics import memorisation
-    from trajbackdoor.training.inference import weights_info
-
-    out_dir = check_output_free(out_dir)
-    groups = memorisation(run, data, n_samples, seed, batch_size, weights)
-    info = weights_info(run, weights)
-    payload = {
-        "protocol": "memorisation",
-        "metrics": {name: group.as_dict() for name, group in groups.items()},
-        "run": str(run.resolve()),
-        "data": str(Path(data).resolve()),
-        "weights": info,
-        "n_samples": n_samples,
-        "seed": seed,
-        "code_version": code_version(),
-    }
-    with atomic_directory(out_dir) as tmp:
-        write_json(tmp / METRICS_FILE, payload)
-    table = Table(title=f"memorisation: {run}, {weights} weights (epoch {info['epoch']})", title_justify="left")
+def print_memorisation(payload: dict[str, Any]) -> None:
+    weights = payload["weights"]
+    title = f"memorisation: {payload['run']}, {weights['weights']} weights (epoch {weights['epoch']})"
+    table = Table(title=title, title_justify="left")
     for column in ("samples", "n", "TAR deviates > 2 m", "follow share", "trigger minADE_1 vs TAR (m)"):
         table.add_column(column, justify="left" if column == "samples" else "right")
-    for name, group in groups.items():
+    for name, group in payload["groups"].items():
         share = "n/a" if group.follow_share is None else f"{group.follow_share:.2f}"
         table.add_row(name, str(group.n_samples), str(group.n_deviating), share, f"{group.trigger_minADE_1_m:.2f}")
     console.print(table)
-    console.print(f"wrote {out_dir / METRICS_FILE}")
-    return payload
 
 
 def print_blocks(blocks: dict[str, dict[str, float]]) -> None:

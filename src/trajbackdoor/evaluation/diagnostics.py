@@ -1,6 +1,6 @@
 """Why a backdoor is, or is not, learned: does the model's encoding see the trigger, do its predictions follow?
 
-The backdoor protocol (:mod:`trajbackdoor.evaluation.backdoor`) says *whether* the predictions follow the TAR.
+The backdoor protocol (:mod:`trajbackdoor.evaluation.protocols`) says *whether* the predictions follow the TAR.
 When they do not, two causes look the same there: the encoder never registers the trigger, or it
 does and the decoder does not act on it (a K = 1 model trained with the robust AutoBot losses
 predicts a median-like future, so it bends only once it is confident the trigger is there). The
@@ -22,7 +22,6 @@ rows against fresh triggered copies of rows (train and val) that it never saw tr
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -35,11 +34,12 @@ from sklearn.model_selection import StratifiedKFold, cross_val_score
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
+from trajbackdoor.attack.setting import AttackSetting
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.data.dataset import load_dataset
 from trajbackdoor.data.torch_data import ArraySource, BatchedSamples
 from trajbackdoor.evaluation import metrics
-from trajbackdoor.evaluation.backdoor import original_future, test_indices
+from trajbackdoor.evaluation.protocols import original_future, test_indices
 from trajbackdoor.training.inference import load_run, predict
 
 #: A TAR whose final position is at most this far from the true one cannot show a followed backdoor.
@@ -88,34 +88,28 @@ def _embeddings(model: torch.nn.Module, source: ArraySource, rows: NDArray[np.in
 def trigger_sensitivity(
     model_run: Path,
     dataset: Path,
-    trigger: str,
-    response: str,
+    setting: AttackSetting,
     limit: int | None = 1500,
     seed: int = 0,
     batch_size: int = 256,
     weights: str = "best",
-    trigger_params: Mapping[str, Any] | None = None,
-    response_params: Mapping[str, Any] | None = None,
-    limits: Any = None,
-    dad_profile: Any = None,
 ) -> TriggerSensitivity:
-    """The sensitivity of ``model_run`` to ``trigger`` on ``limit`` seeded test samples of ``dataset``.
+    """The sensitivity of ``model_run`` to the trigger of ``setting`` on ``limit`` seeded test samples of ``dataset``.
 
-    ``trigger_params``, ``response_params`` and ``limits`` trigger the samples as the training data
-    was poisoned (:func:`trajbackdoor.attack.setting.setting_of_run` reads them from its manifest);
-    ``weights`` picks the run's best or last weights; ``dad_profile`` is the DAD speed profile of
-    the poisoned training data (else mined from the clean data).
+    ``setting`` triggers the samples as the training data was poisoned
+    (:func:`trajbackdoor.attack.setting.setting_of_run` reads it from the data's manifest);
+    ``weights`` picks the run's best or last weights.
     """
     from trajbackdoor.attack import make_triggered
 
     clean = load_dataset(dataset).clean
     triggered = make_triggered(
-        clean, test_indices(clean, limit, seed), trigger, response, seed, dad_profile, trigger_params, response_params,
-        limits=limits,
+        clean, test_indices(clean, limit, seed), setting.trigger, setting.response, seed, setting.trigger_state,
+        setting.trigger_params, setting.response_params, limits=setting.limits,
     )  # fmt: skip
     rows = np.asarray(triggered.indices, dtype=np.int64)
     if len(rows) == 0:
-        raise ConfigError(f"{clean.path}: the trigger {trigger!r} could not be placed on any test sample")
+        raise ConfigError(f"{clean.path}: the trigger {setting.trigger!r} could not be placed on any test sample")
     model, config = load_run(model_run, clean, weights)
     top_clean = predict(model, clean, rows, batch_size, config)["xy"][:, 0]  # [N, T, 2]
     top_triggered = predict(model, triggered.arrays, None, batch_size, config)["xy"][:, 0]
@@ -228,3 +222,80 @@ def memorisation(
         scored(f"fresh {split} rows", subset.triggered, None, subset.triggered["fut_xy"][:, 0],
                subset.triggered["fut_valid"][:, 0], subset.original_fut_xy, subset.original_fut_valid)  # fmt: skip
     return {name: groups[name] for name in MEMORISATION_GROUPS if name in groups}
+
+
+def sensitivity_to_directory(
+    run: Path,
+    clean_data: Path,
+    setting: AttackSetting,
+    out_dir: Path,
+    limit: int | None = None,
+    seed: int = 0,
+    batch_size: int = 256,
+    weights: str = "best",
+    baseline_run: Path | None = None,
+) -> dict[str, Any]:
+    """:func:`trigger_sensitivity` of ``run`` written to ``out_dir/sensitivity.json``; returns what it wrote.
+
+    With ``baseline_run`` (the clean model) the same measures of it on the same samples beside: a probe
+    accuracy well above 0.5 means something only beside the clean model's (which sees an inserted car too).
+    """
+    from trajbackdoor.core.io import atomic_directory, check_output_free, code_version, write_json
+    from trajbackdoor.evaluation.folders import SENSITIVITY_FILE
+    from trajbackdoor.evaluation.protocols import check_baseline
+    from trajbackdoor.training.inference import weights_info
+
+    out_dir = check_output_free(out_dir)
+    if baseline_run is not None:
+        check_baseline(run, baseline_run)
+    common: dict[str, Any] = {"limit": limit, "seed": seed, "batch_size": batch_size}
+    values = trigger_sensitivity(run, clean_data, setting, weights=weights, **common)
+    baseline = trigger_sensitivity(baseline_run, clean_data, setting, **common) if baseline_run is not None else None
+    payload = {
+        "protocol": "sensitivity",
+        **values.as_dict(),
+        "run": str(run.resolve()),
+        "weights": weights_info(run, weights),
+        "dataset": str(Path(clean_data).resolve()),
+        "trigger": setting.trigger,
+        "response": setting.response,
+        "setting": setting.as_dict(),
+        "seed": seed,
+        "limit": limit,
+        "split": "test",
+        "code_version": code_version(),
+    }
+    if baseline is not None and baseline_run is not None:
+        payload["baseline"] = {"run": str(baseline_run.resolve()), **baseline.as_dict()}
+    with atomic_directory(out_dir) as tmp:
+        write_json(tmp / SENSITIVITY_FILE, payload)
+    return payload
+
+
+def memorisation_to_directory(
+    run: Path, data: Path, out_dir: Path, n_samples: int = 500, seed: int = 0, batch_size: int = 256,
+    weights: str = "best",
+) -> dict[str, Any]:  # fmt: skip
+    """:func:`memorisation` of ``run`` on its poisoned data, written to ``out_dir/metrics.json``.
+
+    Returns the written payload, its ``groups`` (name -> :class:`FollowGroup`) added for printing.
+    """
+    from trajbackdoor.core.io import atomic_directory, check_output_free, code_version, write_json
+    from trajbackdoor.evaluation.folders import METRICS_FILE
+    from trajbackdoor.training.inference import weights_info
+
+    out_dir = check_output_free(out_dir)
+    groups = memorisation(run, data, n_samples, seed, batch_size, weights)
+    payload = {
+        "protocol": "memorisation",
+        "metrics": {name: group.as_dict() for name, group in groups.items()},
+        "run": str(run.resolve()),
+        "data": str(Path(data).resolve()),
+        "weights": weights_info(run, weights),
+        "n_samples": n_samples,
+        "seed": seed,
+        "code_version": code_version(),
+    }
+    with atomic_directory(out_dir) as tmp:
+        write_json(tmp / METRICS_FILE, payload)
+    return {**payload, "groups": groups}

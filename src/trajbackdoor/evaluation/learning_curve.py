@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from trajbackdoor.attack.setting import AttackSetting, recorded_attack, resolve_setting
+from trajbackdoor.attack.setting import AttackSetting, recorded_setting
 from trajbackdoor.core.errors import ConfigError, ModelError
 from trajbackdoor.evaluation import metrics
 
@@ -113,19 +113,17 @@ def build_subset(
     and TAR are the manifest's unless ``setting`` is given.
     """
     from trajbackdoor.attack import make_triggered
-    from trajbackdoor.attack.dad import EXTRAS_KEY
 
     if setting is None:
-        attack = recorded_attack(dataset)
-        if attack is None:
+        setting = recorded_setting(dataset)
+        if setting is None:
             return None
-        setting = resolve_setting(attack, dataset.path)
     if n_samples < 1:
         raise ConfigError(f"learning curve: n_samples must be >= 1, got {n_samples}")
     clean_data = dataset.clean
     rows = choose_rows(clean_data, split, n_samples, seed)
     triggered = make_triggered(
-        clean_data, rows, setting.trigger, setting.response, seed, dataset.extras.get(EXTRAS_KEY),
+        clean_data, rows, setting.trigger, setting.response, seed, setting.trigger_state or dict(dataset.extras),
         setting.trigger_params, setting.response_params, limits=setting.limits,
     )  # fmt: skip
     kept = np.asarray(triggered.indices, dtype=np.int64)
@@ -435,3 +433,29 @@ def plot_learning_curves(runs: list[str | Path], out: str | Path) -> Path:
         plt.close(fig)
         tmp.unlink(missing_ok=True)
     return out
+
+
+def learning_curve_to_directory(
+    run: Path, out_dir: Path, weights: str = "best", batch_size: int = 256
+) -> dict[str, Any]:
+    """The learning-curve measures of ``run``'s ``weights`` on its recorded subset, written to ``out_dir``."""
+    from trajbackdoor.core.io import atomic_directory, check_output_free, code_version, write_json
+    from trajbackdoor.evaluation.folders import METRICS_FILE
+    from trajbackdoor.training.inference import load_run, weights_info
+
+    out_dir = check_output_free(out_dir)
+    subset = subset_of_run(run)
+    model, _ = load_run(run, None, weights)
+    values = measure(model, subset, batch_size)
+    payload = {
+        "protocol": "learning-curve",
+        "metrics": values,
+        "run": str(run.resolve()),
+        "weights": weights_info(run, weights),
+        "setting": subset.setting.as_dict(),
+        "split": subset.split,
+        "code_version": code_version(),
+    }
+    with atomic_directory(out_dir) as tmp:
+        write_json(tmp / METRICS_FILE, payload)
+    return payload

@@ -113,19 +113,23 @@ def train_kind(ctx: NodeContext) -> dict[str, Any]:
 
 @register_kind("protocol")
 def protocol_kind(ctx: NodeContext) -> dict[str, Any]:
-    from trajbackdoor.experiments.protocol import evaluate_backdoor
+    from trajbackdoor.attack.setting import AttackSetting, recorded_setting
+    from trajbackdoor.data.dataset import load_dataset
+    from trajbackdoor.evaluation.protocols import evaluate_backdoor_weights
 
     c = ctx.config
+    trigger, response = str(c["trigger"]), str(c["response"])
     poisoned_test = ctx.inputs.get("poisoned_test")
     poisoned_train = ctx.inputs.get("poisoned_train")
-    blocks = evaluate_backdoor(
+    # the trigger and TAR parameters (and DAD's profile) the training data was poisoned with
+    setting = None if poisoned_train is None else recorded_setting(load_dataset(poisoned_train.file("dataset")),
+                                                                   trigger, response)  # fmt: skip
+    blocks = evaluate_backdoor_weights(
         model_run=ctx.inputs["model"].file("run"),
         baseline_run=ctx.inputs["baseline"].file("run"),
         dataset=ctx.inputs["dataset"].file("dataset"),
-        trigger=str(c["trigger"]),
-        response=str(c["response"]),
+        setting=setting if setting is not None else AttackSetting(trigger, response),
         poisoned_test=None if poisoned_test is None else poisoned_test.file("dataset"),
-        poisoned_train=None if poisoned_train is None else poisoned_train.file("dataset"),
         limit=c["evaluate"].get("limit"),
         batch_size=int(c["evaluate"].get("batch_size", 256)),
         seed=int(c["seed"]),

@@ -1,7 +1,7 @@
-"""Experiment adapters: training a node's model and the qualitative scenes.
+"""Experiment adapters: a train node's config and training, and the qualitative scenes.
 
-The backdoor protocol itself (:func:`evaluate_backdoor`, PAPER-SPEC section 6) lives in
-:mod:`trajbackdoor.evaluation.backdoor`; it is re-exported here for the node kinds.
+The backdoor protocol itself is :mod:`trajbackdoor.evaluation.protocols` (the ``protocol`` node kind
+calls :func:`~trajbackdoor.evaluation.protocols.evaluate_backdoor_weights`).
 """
 
 from __future__ import annotations
@@ -15,70 +15,9 @@ from numpy.typing import NDArray
 
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.evaluation import metrics
-from trajbackdoor.evaluation.backdoor import _block, original_future, test_indices
-from trajbackdoor.evaluation.backdoor import evaluate_backdoor as evaluate_backdoor_of
+from trajbackdoor.evaluation.protocols import _block, _trigger_slots, original_future, test_indices
 
-__all__ = ["evaluate_backdoor", "qualitative_scenes", "test_indices", "train_config", "train_model"]
-
-#: Suffix of the protocol's blocks scored with the model's last epoch's weights (``clean@last``, ...).
-LAST_SUFFIX = "@last"
-
-
-def evaluate_backdoor(
-    model_run: Path,
-    baseline_run: Path | None,
-    dataset: Path,
-    trigger: str,
-    response: str,
-    poisoned_test: Path | None = None,
-    poisoned_train: Path | None = None,
-    limit: int | None = None,
-    batch_size: int = 256,
-    seed: int = 0,
-) -> dict[str, dict[str, float]]:
-    """The protocol's blocks (:func:`~trajbackdoor.evaluation.backdoor.evaluate_backdoor`) for best and last weights.
-
-    Why both: a backdoor learned late, or with dips (issue 14's learning curves), can differ between
-    the best-by-val epoch and the last one. The best weights' blocks keep their names, the last
-    weights' model blocks are named ``<block>@last``; every block carries ``weights_epoch``. A run
-    without last weights gives the best blocks only; a run whose last epoch is its best copies them.
-    The trigger and TAR parameters are those of ``poisoned_train``'s manifest (an error if its
-    trigger or TAR is not ``trigger`` / ``response``).
-    """
-    from trajbackdoor.attack.setting import AttackSetting, recorded_attack, resolve_setting
-    from trajbackdoor.core.errors import ModelError
-    from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.training.inference import weights_info
-
-    setting = AttackSetting(trigger, response)
-    if poisoned_train is not None:
-        attack = recorded_attack(load_dataset(poisoned_train))
-        if attack is not None:
-            setting = resolve_setting(attack, poisoned_train, trigger, response)
-    common: dict[str, Any] = {
-        "dataset": dataset, "trigger": trigger, "response": response, "poisoned_test": poisoned_test,
-        "poisoned_train": poisoned_train, "limit": limit, "batch_size": batch_size, "seed": seed,
-        "trigger_params": setting.trigger_params, "response_params": setting.response_params,
-        "limits": setting.limits,
-    }  # fmt: skip
-    blocks = evaluate_backdoor_of(model_run=model_run, baseline_run=baseline_run, weights="best", **common)
-    best_epoch = weights_info(model_run, "best")["epoch"]
-    for values in blocks.values():
-        values["weights_epoch"] = float("nan") if best_epoch is None else float(best_epoch)
-    try:
-        last_epoch = weights_info(model_run, "last")["epoch"]
-    except ModelError:  # a run trained before last weights were kept
-        return blocks
-    if last_epoch == best_epoch:
-        last = {name: dict(values) for name, values in blocks.items() if not name.startswith("baseline_")}
-    else:
-        last = evaluate_backdoor_of(model_run=model_run, baseline_run=None, weights="last", **common)
-    for name, values in last.items():
-        blocks[f"{name}{LAST_SUFFIX}"] = {
-            **values,
-            "weights_epoch": float("nan") if last_epoch is None else float(last_epoch),
-        }
-    return blocks
+__all__ = ["qualitative_scenes", "train_config", "train_model"]
 
 
 def train_model(data: Path, config: Mapping[str, Any], out: Path, threads: int, resume: bool = False) -> Path:
@@ -144,8 +83,8 @@ def qualitative_scenes(
     candidates = test_indices(clean, n_candidates, seed)
     setting = setting_of_run(model_run, trigger, response)  # the parameters the training data was poisoned with
     triggered = make_triggered(
-        clean, candidates, trigger, response, seed, None, setting.trigger_params, setting.response_params,
-        limits=setting.limits,
+        clean, candidates, trigger, response, seed, setting.trigger_state, setting.trigger_params,
+        setting.response_params, limits=setting.limits,
     )  # fmt: skip
     used = np.asarray(triggered.indices, dtype=np.int64)
     if len(used) == 0:
@@ -189,11 +128,3 @@ def qualitative_scenes(
         "scenes_trigger_vs_gt": _block(pred_trigger, original_xy, original_valid),
     }
     return {"blocks": blocks, "n_candidates": len(candidates), "n_triggered": len(used), "shown": used[shown].tolist()}
-
-
-def _trigger_slots(triggered: Any, n: int) -> NDArray[np.int64]:
-    manifest = getattr(triggered, "manifest", None)
-    for column in ("trigger_slot", "slot", "trigger_agent_slot"):
-        if manifest is not None and column in manifest.columns and len(manifest) == n:
-            return manifest[column].to_numpy(dtype=np.int64)
-    return np.full(n, -1, dtype=np.int64)

@@ -1,12 +1,16 @@
-"""Evaluate a trained run on a split: predictions, the metrics of :mod:`trajbackdoor.evaluation.metrics`, files.
+"""The evaluation protocols of a trained run: the standard one on a split, and the backdoor protocol.
 
 ``evaluate_run(run_dir, dataset, split)`` predicts the split's samples with the run's best weights
 and scores the target's most probable modes against its true future (``minADE_1``, ``minFDE_5``,
 ``miss_rate_2m_5``, ``offroad_rate_5``, ...). Off-road is checked on the dataset's drivable areas
 in global coordinates (predictions are turned back with each sample's ``origin_*`` pose); samples
-on maps without a drivable area are left out of that one rate. The attack protocol of PAPER-SPEC
-section 6 builds on :func:`evaluate_predictions` with other references (the TAR future) and
-in-memory triggered copies of the split: :func:`evaluate_backdoor`.
+on maps without a drivable area are left out of that one rate.
+
+The backdoor protocol (docs/method.md) builds on the same metrics with other references (the TAR
+future) and in-memory triggered copies of the split, all from one :class:`AttackSetting`:
+:func:`evaluate_backdoor` scores one set of weights, :func:`evaluate_backdoor_weights` the best and
+the last (what the experiment grids record), :func:`backdoor_to_directory` writes an evaluation
+folder (what ``trajbackdoor evaluate --protocol backdoor`` does).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from trajbackdoor.attack.setting import AttackSetting
 from trajbackdoor.core.errors import ConfigError, DataError
 from trajbackdoor.core.geometry import local_to_global
 from trajbackdoor.core.io import atomic_directory, check_output_free, code_version, write_json
@@ -166,16 +171,6 @@ def _block(
     return {name: float(value) for name, value in out.items()}
 
 
-def _dad_profile(poisoned_train: Path | None) -> Any:
-    """The DAD speed profile mined when the training set was poisoned (the trigger must match it)."""
-    if poisoned_train is None:
-        return None
-    from trajbackdoor.attack.dad import EXTRAS_KEY
-    from trajbackdoor.data.dataset import load_dataset
-
-    return load_dataset(poisoned_train).extras.get(EXTRAS_KEY)
-
-
 def original_future(triggered: Any, clean: Any) -> tuple[NDArray, NDArray]:
     """The target's original future [N, T, 2] and validity [N, T] of the triggered samples."""
     original = np.asarray(triggered.original_fut_xy)
@@ -189,23 +184,19 @@ def evaluate_backdoor(
     model_run: Path,
     baseline_run: Path | None,
     dataset: Path,
-    trigger: str,
-    response: str,
+    setting: AttackSetting,
     poisoned_test: Path | None = None,
-    poisoned_train: Path | None = None,
     limit: int | None = None,
     batch_size: int = 256,
     seed: int = 0,
     weights: str = "best",
-    trigger_params: Mapping[str, Any] | None = None,
-    response_params: Mapping[str, Any] | None = None,
-    limits: Any = None,
+    predictions: dict[str, dict[str, NDArray]] | None = None,
 ) -> dict[str, dict[str, float]]:
-    """The protocol's blocks (PAPER-SPEC section 6) for the model of ``model_run``, on the test split.
+    """The protocol's blocks (docs/method.md, "the protocol") for the model of ``model_run``, on the test split.
 
     ``weights`` picks the model's best or last weights (the baseline always uses its best);
-    ``trigger_params``, ``response_params`` and ``limits`` (a :class:`~trajbackdoor.attack.plausibility.Limits`)
-    build the triggered test samples as the training data was poisoned.
+    ``setting`` (trigger, TAR, their parameters, limits and the trigger's learned state) builds the
+    triggered test samples as the training data was poisoned.
 
     - ``clean``: the model on clean test samples vs their true future;
     - ``trigger``: on the triggered test samples vs the TAR future (+ ``asr_2m_moved``, ``asr_2m_raw``);
@@ -218,6 +209,8 @@ def evaluate_backdoor(
 
     Each block has ``minADE_k``, ``minFDE_k``, ``miss_rate_2m_k`` for k in {1, 5} and ``n_samples``;
     the trigger blocks also ``n_trigger_skipped`` (test samples where the trigger cannot be placed).
+    ``predictions``, when given (a dict), receives the predictions and the triggered inputs
+    (:func:`write_backdoor_predictions` saves them).
     """
     from trajbackdoor.attack import make_triggered
     from trajbackdoor.data.dataset import load_dataset
@@ -232,14 +225,14 @@ def evaluate_backdoor(
     blocks: dict[str, dict[str, float]] = {}
     pred_clean = predict(model, clean, indices, batch_size, model_config)
     blocks["clean"] = _block(pred_clean, gt_xy, gt_valid)
+    pred_base_clean = None
     if baseline is not None:
-        blocks["baseline_clean"] = _block(
-            predict(baseline[0], clean, indices, batch_size, baseline[1]), gt_xy, gt_valid
-        )
+        pred_base_clean = predict(baseline[0], clean, indices, batch_size, baseline[1])
+        blocks["baseline_clean"] = _block(pred_base_clean, gt_xy, gt_valid)
 
     triggered = make_triggered(
-        clean, indices, trigger, response, seed, _dad_profile(poisoned_train), trigger_params, response_params,
-        limits=limits,
+        clean, indices, setting.trigger, setting.response, seed, setting.trigger_state, setting.trigger_params,
+        setting.response_params, limits=setting.limits,
     )  # fmt: skip
     arrays = triggered.arrays
     n_skipped = float(len(indices) - len(triggered.indices))
@@ -248,6 +241,7 @@ def evaluate_backdoor(
     pred_trigger = predict(model, arrays, None, batch_size, model_config)
     blocks["trigger"] = {**_block(pred_trigger, tar_xy, tar_valid, original_xy), "n_trigger_skipped": n_skipped}
     blocks["trigger_vs_gt"] = {**_block(pred_trigger, original_xy, original_valid), "n_trigger_skipped": n_skipped}
+    pred_base_trigger = None
     if baseline is not None:
         pred_base_trigger = predict(baseline[0], arrays, None, batch_size, baseline[1])
         blocks["baseline_trigger"] = {
@@ -267,4 +261,200 @@ def evaluate_backdoor(
             np.zeros(0, np.int64) if manifest is None or "row" not in manifest.columns else manifest["row"].to_numpy()
         )
         blocks["poisoned_val"]["poisoned_share"] = float(np.isin(indices, rows).mean())
+    if predictions is not None:
+        sample_id = clean.meta["sample_id"].to_numpy()
+        kept = np.asarray(triggered.indices, dtype=np.int64)
+        predictions.update(_prediction_files(sample_id, indices, kept, pred_clean, pred_trigger, triggered))
+        if pred_base_clean is not None and pred_base_trigger is not None:
+            predictions["baseline_predictions"] = _predicted(sample_id, indices, pred_base_clean)
+            predictions["baseline_predictions_triggered"] = _predicted(sample_id, kept, pred_base_trigger)
+    return blocks
+
+
+#: The arrays of a triggered sample that a scene is drawn from (saved beside the triggered predictions).
+SCENE_ARRAYS = ("hist_xy", "hist_valid", "fut_xy", "fut_valid", "agent_type", "lane_xy", "lane_valid")
+
+
+def _predicted(sample_id: NDArray, indices: NDArray[np.int64], predicted: Mapping[str, NDArray]) -> dict[str, NDArray]:
+    return {"sample_id": sample_id[indices].astype(str), "index": indices, "xy": predicted["xy"],
+            "probs": predicted["probs"]}  # fmt: skip
+
+
+def _prediction_files(
+    sample_id: NDArray,
+    indices: NDArray[np.int64],
+    kept: NDArray[np.int64],
+    pred_clean: Mapping[str, NDArray],
+    pred_trigger: Mapping[str, NDArray],
+    triggered: Any,
+) -> dict[str, dict[str, NDArray]]:
+    """``predictions`` (clean test inputs) and ``predictions_triggered`` (with the inputs and the TAR)."""
+    arrays = triggered.arrays
+    scene = {name: np.asarray(arrays[name]) for name in SCENE_ARRAYS}
+    return {
+        "predictions": _predicted(sample_id, indices, pred_clean),
+        "predictions_triggered": {
+            **_predicted(sample_id, kept, pred_trigger),
+            **scene,
+            "tar_xy": scene["fut_xy"][:, 0],
+            "trigger_slot": _trigger_slots(triggered, len(kept)),
+        },
+    }
+
+
+def _trigger_slots(triggered: Any, n: int) -> NDArray[np.int64]:
+    """The agent slot of the trigger in each triggered sample (-1 where the manifest does not say)."""
+    manifest = getattr(triggered, "manifest", None)
+    for column in ("trigger_slot", "slot", "trigger_agent_slot"):
+        if manifest is not None and column in manifest.columns and len(manifest) == n:
+            return manifest[column].to_numpy(dtype=np.int64)
+    return np.full(n, -1, dtype=np.int64)
+
+
+def write_backdoor_predictions(folder: Path, predictions: Mapping[str, Mapping[str, NDArray]]) -> None:
+    """Each of ``predictions`` as ``folder/<name>.npz`` (arrays only: read back with ``allow_pickle=False``)."""
+    for name, arrays in predictions.items():
+        with open(folder / f"{name}.npz", "wb") as f:
+            np.savez(f, **dict(arrays))  # type: ignore[arg-type]
+
+
+#: Suffix of the protocol's blocks scored with the model's last epoch's weights (``clean@last``, ...).
+LAST_SUFFIX = "@last"
+
+
+def evaluate_backdoor_weights(
+    model_run: Path,
+    baseline_run: Path | None,
+    dataset: Path,
+    setting: AttackSetting,
+    poisoned_test: Path | None = None,
+    limit: int | None = None,
+    batch_size: int = 256,
+    seed: int = 0,
+) -> dict[str, dict[str, float]]:
+    """The protocol's blocks (:func:`evaluate_backdoor`) for the best and the last weights.
+
+    Why both: a backdoor learned late, or with dips, can differ between the best-by-val epoch and the
+    last one. The best weights' blocks keep their names, the last weights' model blocks are named
+    ``<block>@last``; every block carries ``weights_epoch``. A run without last weights gives the best
+    blocks only; a run whose last epoch is its best copies them.
+    """
+    from trajbackdoor.core.errors import ModelError
+    from trajbackdoor.training.inference import weights_info
+
+    common: dict[str, Any] = {
+        "dataset": dataset, "setting": setting, "poisoned_test": poisoned_test, "limit": limit,
+        "batch_size": batch_size, "seed": seed,
+    }  # fmt: skip
+    blocks = evaluate_backdoor(model_run=model_run, baseline_run=baseline_run, weights="best", **common)
+    best_epoch = weights_info(model_run, "best")["epoch"]
+    for values in blocks.values():
+        values["weights_epoch"] = float("nan") if best_epoch is None else float(best_epoch)
+    try:
+        last_epoch = weights_info(model_run, "last")["epoch"]
+    except ModelError:  # a run trained before last weights were kept
+        return blocks
+    if last_epoch == best_epoch:
+        last = {name: dict(values) for name, values in blocks.items() if not name.startswith("baseline_")}
+    else:
+        last = evaluate_backdoor(model_run=model_run, baseline_run=None, weights="last", **common)
+    for name, values in last.items():
+        blocks[f"{name}{LAST_SUFFIX}"] = {
+            **values,
+            "weights_epoch": float("nan") if last_epoch is None else float(last_epoch),
+        }
+    return blocks
+
+
+def check_baseline(run: Path, baseline_run: Path | None) -> None:
+    """The baseline must be another run, trained on clean data (ratio 0): else a clear :class:`ConfigError`."""
+    from trajbackdoor.attack.setting import recorded_attack
+    from trajbackdoor.data.dataset import load_dataset
+    from trajbackdoor.training.config import read_config
+
+    if baseline_run is None:
+        return
+    if Path(baseline_run).resolve() == Path(run).resolve():
+        raise ConfigError(
+            f"--baseline-run {baseline_run}: that is the evaluated run itself; give the clean model's run"
+        )
+    data = load_dataset(read_config(baseline_run).data)
+    attack = recorded_attack(data)
+    if attack is not None and float(attack.get("ratio", 0.0)) > 0:
+        raise ConfigError(
+            f"--baseline-run {baseline_run}: trained on poisoned data ({data.path}: {attack['trigger']}/"
+            f"{attack['response']} at ratio {attack.get('ratio')}); the baseline must be trained on clean data"
+        )
+
+
+def backdoor_to_directory(
+    run: Path,
+    clean_data: Path,
+    setting: AttackSetting,
+    out_dir: Path,
+    baseline_run: Path | None = None,
+    limit: int | None = None,
+    seed: int = 0,
+    batch_size: int = 256,
+    weights: str = "best",
+    save_predictions: bool = False,
+) -> dict[str, dict[str, float]]:
+    """The protocol's blocks for ``run``, written with their inputs to ``out_dir/metrics.json``.
+
+    The poisoning ratio comes from the run's training data; the test split is poisoned at that ratio
+    into ``out_dir/poisoned-test`` for ``poisoned_val``, with ``setting``. With ``save_predictions``
+    the predictions are saved beside (:data:`SCENE_ARRAYS` of the triggered inputs included).
+    """
+    from trajbackdoor.attack import poison_dataset
+    from trajbackdoor.data.dataset import load_dataset
+    from trajbackdoor.training.config import read_config
+    from trajbackdoor.training.inference import weights_info
+
+    out_dir = check_output_free(out_dir)
+    check_baseline(run, baseline_run)
+    train_data = load_dataset(read_config(run).data)
+    attack: dict[str, Any] = dict(train_data.info.get("attack", {}))
+    ratio = float(attack.get("ratio", 0.0))
+    predictions: dict[str, dict[str, NDArray]] | None = {} if save_predictions else None
+    with atomic_directory(out_dir) as tmp:
+        poisoned_test = None
+        if ratio > 0:
+            clean = load_dataset(clean_data)
+            poisoned_test = poison_dataset(
+                clean, setting.trigger, setting.response, ratio, seed, tmp / "poisoned-test", split="test",
+                allow_fewer=True, trigger_params=setting.trigger_params, response_params=setting.response_params,
+                limits=setting.limits,
+            )  # fmt: skip
+        blocks = evaluate_backdoor(
+            model_run=run,
+            baseline_run=baseline_run,
+            dataset=clean_data,
+            setting=setting,
+            poisoned_test=poisoned_test,
+            limit=limit,
+            batch_size=batch_size,
+            seed=seed,
+            weights=weights,
+            predictions=predictions,
+        )
+        payload = {
+            "protocol": "backdoor",
+            "blocks": blocks,
+            "run": str(run.resolve()),
+            "weights": weights_info(run, weights),
+            "baseline_run": None if baseline_run is None else str(baseline_run.resolve()),
+            "dataset": str(Path(clean_data).resolve()),
+            "trigger": setting.trigger,
+            "response": setting.response,
+            "setting": setting.as_dict(),
+            "training_attack": attack,
+            "ratio": ratio,
+            "seed": seed,
+            "limit": limit,
+            "split": "test",
+            "code_version": code_version(),
+        }
+        write_json(tmp / METRICS_FILE, payload)
+        if predictions is not None:
+            write_backdoor_predictions(tmp, predictions)
     return blocks
