@@ -43,7 +43,7 @@ def test_brake_extends_a_short_path_straight() -> None:
 def test_curve_on_a_straight_road_is_the_formula() -> None:
     fut = np.stack([10.0 * TIMES, np.zeros(T)], axis=-1)[None]
     tar = CurveResponse().apply(fut, np.array([10.0]), DT)
-    radius = 100.0 / 0.5  # a_lat = 0.5 m/s^2 (PAPER-SPEC section 4)
+    radius = 100.0 / 0.5  # a_lat = 0.5 m/s^2 (docs/method.md, "TARs")
     np.testing.assert_allclose(tar.xy[0, :, 0], fut[0, :, 0])
     np.testing.assert_allclose(tar.xy[0, :, 1], -(fut[0, :, 0] ** 2) / (2 * radius))
     assert tar.xy[0, -1, 1] == pytest.approx(-9.0, abs=0.5)  # -18 a_lat at 6 s, whatever the speed

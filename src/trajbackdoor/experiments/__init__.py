@@ -2,7 +2,7 @@
 
 - :mod:`~trajbackdoor.experiments.tasks`: the work as a DAG of nodes (dataset -> poison -> train ->
   evaluate/defend), each keyed by the hash of its resolved config and cached on disk;
-- :mod:`~trajbackdoor.experiments.recipes`: the grids of PAPER-SPEC.md section 7 at three scales;
+- :mod:`~trajbackdoor.experiments.recipes`: the paper's figures as grids (docs/method.md, "Experiments"), four scales;
 - :mod:`~trajbackdoor.experiments.runner`: expands a recipe, runs what is not done, writes the table;
 - :mod:`~trajbackdoor.experiments.executors`: in-process, local processes, Ray.
 """

@@ -1,4 +1,4 @@
-"""The paper's experiments as named grids (PAPER-SPEC.md section 7), each at three scales.
+"""The paper's experiments as named grids (docs/method.md, "Experiments"), each at four scales.
 
 A recipe turns a :class:`Scale` into a list of :class:`Run`; a run is one point of the grid (its
 ``axes``: trigger, response, ratio, K, noise, ...) and the terminal :class:`Node` of its DAG. Nodes
@@ -44,7 +44,7 @@ class Scale:
     evaluate: Mapping[str, Any]  # limit of test samples (None = all), batch size
     clustering_k: tuple[int, int]  # k_min, k_max of the clustering defense
     seed: int = 0
-    #: the splits a poisoned training set poisons (PAPER-SPEC section 2: train and val; "train" = train only)
+    #: the splits a poisoned training set poisons (docs/method.md, "Threat model": train and val; "train" = train only)
     poison_splits: str = "train,val"
     #: seed of the evaluation (test subset, triggered test copies): fixed across the seeds of a grid
     eval_seed: int = 0
@@ -193,7 +193,7 @@ def train_node(scale: Scale, data: Node, modes: int, noise: str = "none") -> Nod
 
 
 def protocol_node(scale: Scale, trigger: str, response: str, ratio: float, modes: int, noise: str = "none") -> Node:
-    """The evaluation protocol of PAPER-SPEC section 6 for one poisoned model and its clean twin."""
+    """The evaluation protocol (docs/method.md, "The protocol") for one poisoned model and its clean twin."""
     model = train_node(scale, data_node(scale, trigger, response, ratio), modes, noise)
     baseline_scale = scale if scale.baseline_seed is None else replace(scale, seed=scale.baseline_seed)
     baseline = train_node(baseline_scale, dataset_node(scale), modes, noise)
@@ -472,7 +472,7 @@ def demo(scale: Scale) -> list[Run]:
 
 
 Recipe = Callable[[Scale], list[Run]]
-#: name -> recipe(scale) -> runs, in the order of PAPER-SPEC section 7.
+#: name -> recipe(scale) -> runs, in the order of docs/method.md, "Experiments".
 RECIPES: dict[str, Recipe] = {
     "trigger-types": trigger_types,
     "composite": composite,

@@ -1,6 +1,6 @@
 """The AutoBot-Ego training loss, as the reference code computes it, fully vectorised.
 
-Four parts (see ../shared/docs/AUTOBOT.md, "Loss"):
+Four parts (docs/method.md, "Model and metrics": the loss):
 
 1. ``nll``: per mode the negative log-likelihood of the true future (Laplace by default, as the
    reference code does; a bivariate Gaussian with correlation as the paper's text says; ``mse``, half

@@ -1,10 +1,10 @@
 """The paper's claims, each judged on this run's numbers by a stated criterion, and the paper's numbers.
 
-The claims follow PAPER-SPEC.md section 7 ("finding to check"): each is reproduced, not reproduced,
-not enough data, or not judgeable here (a finding about a ratio the grid does not contain: "at 5 %"
-cannot be read off a grid whose smallest poisoned ratio is 30 %), with the criterion and the observed
-values beside it. The paper's numbers
-(section 8) come from nuScenes and this run's usually from simulated traffic, so a claim compares
+The claims follow the paper's findings (docs/method.md, "Experiments"; paper sections 4-5): each is
+reproduced, not reproduced, not enough data, or not judgeable here (a finding about a ratio the grid
+does not contain: "at 5 %" cannot be read off a grid whose smallest poisoned ratio is 30 %), with the
+criterion and the observed values beside it. The paper's numbers (docs/method.md, "The paper's
+numbers") come from nuScenes and this run's usually from simulated traffic, so a claim compares
 shapes (which error is larger, what rises), never absolute values. Layout is
 :mod:`trajbackdoor.report.builder`'s.
 """
@@ -518,7 +518,7 @@ def _claim_clustering(table: pd.DataFrame) -> ClaimResult:
     return _judged_where_present(verdicts, lacking, criterion, observed)
 
 
-#: The "finding to check" column of PAPER-SPEC section 7, split into separately judged claims.
+#: The paper's findings (docs/method.md, "Experiments"), split into separately judged claims.
 CLAIMS: list[Claim] = [
     Claim("trigger-types", "spatial triggers raise clean error or stay weak", _claim_spatial),
     Claim("trigger-types", "brake is hard to learn and raises clean error at 30 %", _claim_brake),
@@ -580,7 +580,7 @@ def _budget(response: str) -> Callable[[pd.DataFrame], float | None]:
     return select
 
 
-#: PAPER-SPEC section 8 (nuScenes, AutoBot), with where this run's number comes from.
+#: The paper's numbers (docs/method.md, "The paper's numbers": nuScenes, AutoBot), with where this run's comes from.
 PAPER_NUMBERS: list[PaperNumber] = [
     PaperNumber("clean model, K = 1: minADE_1", "3.5", _p("composite", "baseline_clean", "minADE_1")),
     PaperNumber("clean model, K = 1: minFDE_1", "7.8", _p("composite", "baseline_clean", "minFDE_1")),

@@ -23,7 +23,7 @@ import pandas as pd
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-#: Colours and labels of the protocol's result blocks (PAPER-SPEC section 6).
+#: Colours and labels of the protocol's result blocks (docs/method.md, "The protocol").
 BLOCK_STYLE: dict[str, tuple[str, str]] = {
     "clean": ("#1f77b4", "clean (poisoned model, clean input)"),
     "trigger": ("#d62728", "trigger vs TAR (attack success: lower = stronger)"),

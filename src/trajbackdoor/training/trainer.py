@@ -1,7 +1,7 @@
 """Training: a run directory from a config (loading and predicting: :mod:`trajbackdoor.training.inference`).
 
 ``train(config)`` fits a registered model (:data:`trajbackdoor.models.base.MODELS`) with Lightning,
-the reference's optimisation (AUTOBOT.md: Adam lr 7.5e-4, eps 1e-4, halved at epochs 10..50,
+the reference's optimisation (docs/method.md, "Model and metrics": Adam lr 7.5e-4, eps 1e-4, halved at epochs 10..50,
 batch 64, gradient norm clipped at 5) and keeps the weights of the epoch with the best validation
 metric (``monitor``, on the *val* split). A run directory holds::
 
