@@ -1,4 +1,4 @@
-"""Cost of the backdoor's learning curve (issue 14: under 10 % of an epoch), on real training.
+"""Cost of the backdoor's learning curve (target: under 10 % of an epoch), on real training.
 
 Usage: ``python bench/learning_curve.py [DATA] [--epochs N] [--samples N] [--limit-train N]``.
 DATA is a poisoned dataset; without it, the SUMO ``demo`` preset is simulated once into

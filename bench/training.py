@@ -1,4 +1,4 @@
-"""Quality and cost of training (issue 3): AutoBot-Ego small vs constant velocity on SUMO demo data.
+"""Quality and cost of training: AutoBot-Ego small vs constant velocity on SUMO demo data.
 
 Usage: ``python bench/training.py [DATASET] [--epochs N] [--limit-train N]``. Without a dataset, a
 SUMO dataset of the ``demo`` preset (~20k train, ~3k val, ~3k test samples) is simulated once into

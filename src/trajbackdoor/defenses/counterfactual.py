@@ -24,8 +24,8 @@ removing one behind should change little). Scores (``score`` option):
   not move the prediction like that;
 - ``uncertainty``: ``relevance`` divided by the model's own spread of the final position over its
   modes (+1 m): a shift within what the model already considers possible counts less;
-- ``naive``: the displacement of the top-1 mode's final position (the issue's measured starting
-  point; no calibration beyond the threshold).
+- ``naive``: the displacement of the top-1 mode's final position (the simplest score, the baseline
+  the others improve on; no calibration beyond the threshold).
 """
 
 from __future__ import annotations

@@ -39,7 +39,7 @@ def pseudo_classes(
         raise ConfigError(f"pseudo-classes: k = {k} must lie in 1..{n} (the number of samples)")
     if k == 1:
         return np.zeros(n, dtype=np.int64)
-    with threadpool_limits(1):  # small fits: OpenMP threads only contend (measured 20x slower on 2 busy cores)
+    with threadpool_limits(1):  # small fits: OpenMP threads only contend (far slower on busy cores: bench/README.md)
         labels, _ = fit_kmeans(future_features(fut_xy, fut_valid), k, seed=seed, n_init=3)
     return labels
 

@@ -366,7 +366,7 @@ FACTORS: dict[str, Mapping[str, Any]] = {
     "moving-targets": {"poisoning": {"limits": {"min_response_deviation_m": 5.0}}},
     # a more prominent trigger: the braking vehicle 12 m behind instead of 25 m
     "trigger-closer": {"poisoning": {"trigger_params": {"distance_m": 12.0}}},
-    # a more prominent trigger: the braking vehicle starts at >= 10 m/s (was 3 m/s), a harder brake
+    # a more prominent trigger: the braking vehicle starts at >= 10 m/s (default 3 m/s), a harder brake
     "trigger-faster": {"poisoning": {"trigger_params": {"min_speed_mps": 10.0}}},
 }
 

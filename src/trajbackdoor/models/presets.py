@@ -30,9 +30,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # Demo size (0.29 M parameters with 5 modes): d 64, 8 heads (4 for the map), 1 encoder block +
     # 2 decoder layers (the map attention sits before the second decoder layer), ff 192, on the
-    # default dataset shapes (64 lanes x 20 points). Fast path, batch 64, 2 quiet cores: ~620 training
-    # samples/s at K = 5 and ~1,350 at K = 1, so an epoch of 20k samples takes 15-35 s of training
-    # (bench/model.py --preset small --modes 1).
+    # default dataset shapes (64 lanes x 20 points): sized so that the demo's two trainings fit in
+    # minutes on 2 CPU cores (its throughput: bench/README.md, bench/model.py --preset small).
     "small": {
         "d_model": 64,
         "heads": 8,

@@ -116,8 +116,8 @@ class TrajectoryModule(L.LightningModule):
         self.config = config
         self.noise = noise_by_name(config.noise)
         # The training loss parts summed over the epoch's samples (value x batch size) and the sample
-        # count: kept here, not by ``self.log`` per step (Lightning's per-call bookkeeping was ~5 ms of a
-        # ~67 ms step of the small model, K = 1), and read once per epoch by :meth:`train_epoch_means`.
+        # count: kept here, not by ``self.log`` per step (Lightning's per-call bookkeeping is a visible
+        # share of a small model's step: bench/README.md), and read once per epoch by :meth:`train_epoch_means`.
         self._train_sums: dict[str, torch.Tensor | float] = {}
         self._train_samples = 0
 
@@ -194,8 +194,8 @@ class TrajectoryModule(L.LightningModule):
 
     def configure_optimizers(self) -> Any:
         params = list(self.model.parameters())
-        # One fused kernel for all parameters: the default per-tensor loop on CPU was 3.2 ms of a
-        # ~90 ms single-thread step of the small model (fused: 0.6 ms), the same Adam.
+        # One fused kernel for all parameters, the same Adam: the default per-tensor loop costs several
+        # times more per step on CPU (bench/README.md).
         fused = all(p.device.type in ("cpu", "cuda") for p in params)
         optimizer = torch.optim.Adam(params, lr=self.config.lr, eps=self.config.adam_eps, fused=fused)
         scheduler = torch.optim.lr_scheduler.MultiStepLR(
