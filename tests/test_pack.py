@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import json
+import shutil
 from pathlib import Path
 
 import pandas as pd
 import pytest
 
 from trajbackdoor.core.errors import ConfigError
-from trajbackdoor.experiments.pack import pack_results
-from trajbackdoor.experiments.runner import CACHE_DIR, run_recipe
+from trajbackdoor.experiments.pack import PACKED_FILE, pack_results
+from trajbackdoor.experiments.runner import CACHE_DIR, GridSummary, run_recipe
 from trajbackdoor.experiments.tasks import node_dir, read_node
 from trajbackdoor.report.builder import build_report
 
@@ -26,10 +28,20 @@ def _clean_training(results: Path) -> Path:
     raise AssertionError("no clean training in the grid")
 
 
-def test_a_packed_grid_resumes_without_retraining_and_reports_the_same(tmp_path: Path) -> None:
-    original, packed = tmp_path / "original", tmp_path / "packed"
+@pytest.fixture(scope="module")
+def brake_grid(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, GridSummary]:
+    """The tiny composite grid of the brake TAR (trained once for this module; the tests pack copies of it)."""
+    original = tmp_path_factory.mktemp("grid") / "original"
     first = run_recipe("composite", "tiny", original, executor="inprocess", progress=False, only={"response": "brake"})
     assert first.ok and first.completed
+    return original, first
+
+
+def test_a_packed_grid_resumes_without_retraining_and_reports_the_same(
+    tmp_path: Path, brake_grid: tuple[Path, GridSummary]
+) -> None:
+    original, first = brake_grid
+    packed = tmp_path / "packed"
     in_progress = original / CACHE_DIR / "train" / ".0123abcd.partial" / "run" / "checkpoints"
     in_progress.mkdir(parents=True)
     (in_progress / "last.ckpt").write_bytes(b"epoch 3")
@@ -41,7 +53,14 @@ def test_a_packed_grid_resumes_without_retraining_and_reports_the_same(tmp_path:
     assert not list((packed / CACHE_DIR / "train").glob("*/run/checkpoints"))  # finished: weights only
     assert _size_bytes(packed) < _size_bytes(original) / 3
     clean = _clean_training(packed)
-    assert (clean / "run" / "best.pt").exists() and (clean / "run" / "last.pt").exists()
+    # by default what later grids read: the poisoned models' best weights (with a record of what was left
+    # out), the clean model's best and last (every later grid's 0 % run evaluates it again)
+    poisoned = sorted(t for t in (packed / CACHE_DIR / "train").iterdir() if t != clean)
+    assert poisoned and all((t / "run" / "best.pt").exists() and not (t / "run" / "last.pt").exists() for t in poisoned)
+    assert all('"run/last.pt"' in (t / PACKED_FILE).read_text() for t in poisoned)
+    assert summary.dropped_weights == len(poisoned) and summary.dropped_bytes > 0
+    assert (clean / "run" / "last.pt").exists() and not (clean / PACKED_FILE).exists()
+    assert max(p.stat().st_size for p in packed.rglob("*") if p.is_file()) <= 1.5e6
     stamp = (clean / "node.json").stat().st_mtime_ns
 
     again = run_recipe("composite", "tiny", packed, executor="inprocess", progress=False, only={"response": "brake"})
@@ -62,10 +81,66 @@ def test_a_packed_grid_resumes_without_retraining_and_reports_the_same(tmp_path:
     rows = pd.read_csv(packed / "results.csv")
     assert set(rows["response"]) == {"brake", "curve"}
 
-    with_partials = pack_results(original, tmp_path / "with-partials", partials=True)
-    assert with_partials.partials == 1
+    with_partials = pack_results(original, tmp_path / "with-partials", partials=True, weights=("best", "last"))
+    assert with_partials.partials == 1 and with_partials.dropped_weights == 0
     kept = tmp_path / "with-partials" / CACHE_DIR / "train" / ".0123abcd.partial" / "run" / "checkpoints" / "last.ckpt"
     assert kept.read_bytes() == b"epoch 3"
+    assert not list((tmp_path / "with-partials").rglob(PACKED_FILE))
+    assert (_clean_training(tmp_path / "with-partials") / "run" / "last.pt").exists()
+
+
+def _rerun_one_protocol(results: Path) -> tuple[str, str]:
+    """Forget the protocol node of one poisoned run (and its record), as a later grid with a new evaluation would
+    ask for one; returns the run's key and the removed record's text."""
+    for record in sorted(results.glob("composite/*/result.json")):
+        text = record.read_text()
+        values = json.loads(text)
+        if float(values["axes"]["ratio"]) == 0.0:
+            continue
+        kind, key = str(values["node"]).split("/")
+        shutil.rmtree(results / CACHE_DIR / kind / key)
+        record.unlink()
+        return record.parent.name, text
+    raise AssertionError("no poisoned run")
+
+
+def test_a_protocol_on_a_training_packed_without_last_weights_is_a_clear_error(
+    tmp_path: Path, brake_grid: tuple[Path, GridSummary]
+) -> None:
+    original, _ = brake_grid
+    only = {"response": "brake"}
+    best_only, both = tmp_path / "best-only", tmp_path / "both"
+    pack_results(original, best_only)
+    pack_results(original, both, weights=("best", "last"))
+
+    key, _ = _rerun_one_protocol(best_only)
+    again = run_recipe("composite", "tiny", best_only, executor="inprocess", progress=False, only=only)
+    assert not again.ok and set(again.failed) == {key}
+    assert "last.pt left out when this results folder was packed" in again.failed[key]
+    assert "--weights best,last" in again.failed[key]
+    assert not (best_only / "composite" / key / "result.json").exists()  # no result without its @last blocks
+
+    key, before = _rerun_one_protocol(both)
+    again = run_recipe("composite", "tiny", both, executor="inprocess", progress=False, only=only)
+    assert again.ok and again.nodes_run >= 1
+    after = json.loads((both / "composite" / key / "result.json").read_text())["result"]["blocks"]
+    assert after == json.loads(before)["result"]["blocks"]  # the same numbers, @last blocks included
+    assert any(name.endswith("@last") for name in after)
+
+
+def test_the_size_guard_refuses_large_files_unless_lifted(tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    checkpoint = results / CACHE_DIR / "train" / ".0123abcd.partial" / "run" / "checkpoints" / "last.ckpt"
+    checkpoint.parent.mkdir(parents=True)
+    checkpoint.write_bytes(b"\0" * 2_000_000)  # a training in progress: weights and optimizer state
+    assert pack_results(results, tmp_path / "no-partials").partials == 0  # left out by default: no refusal
+    with pytest.raises(ConfigError, match=r"1 file\(s\) over the pack's limit of 1.5 MB: .*last\.ckpt \(2\.00 MB\)"):
+        pack_results(results, tmp_path / "refused", partials=True)
+    assert not (tmp_path / "refused").exists()  # refused before anything is written
+    assert pack_results(results, tmp_path / "lifted", partials=True, max_file_mb=None).partials == 1
+    assert pack_results(results, tmp_path / "larger", partials=True, max_file_mb=2.5).partials == 1
+    with pytest.raises(ConfigError, match="unknown weights"):
+        pack_results(results, tmp_path / "bad", weights=("final",))
 
 
 def _dataset_key(training: Path) -> str:

@@ -99,21 +99,42 @@ def register(app: CliApp) -> None:
         results: Path = typer.Argument(..., help="Results folder of `experiment run`."),
         out: Path = typer.Option(..., "--out", help="New folder for the packed copy."),
         partials: bool = typer.Option(
-            False, "--partials", help="Also the trainings in progress, whole, so that they resume where they were."
+            False,
+            "--partials",
+            help="Also the trainings in progress, whole (optimizer state included: over the size limit), so that "
+            "they resume where they were.",
+        ),
+        weights: str = typer.Option(
+            "best",
+            "--weights",
+            help="The weights a finished training keeps: best (default: what later grids read), best,last, or none "
+            "(a pack for the report). A training not yet evaluated keeps both.",
+        ),
+        max_file_mb: float = typer.Option(
+            1.5, "--max-file-mb", min=0.0, help="Refuse the pack if a file is larger (MB): a pack meant for git."
+        ),
+        no_size_limit: bool = typer.Option(
+            False, "--no-size-limit", help="No file size limit (a copy between machines, not for git)."
         ),
     ) -> None:
         """Copy what a grid cannot rebuild (run records, trained models, evaluations) without its datasets.
 
         The copy is a results folder: `experiment run --out OUT` resumes the grid in it on another machine
-        (rebuilding the datasets first) and `report OUT` writes its report.
+        (rebuilding the datasets first) and `report OUT` writes its report. A node that needs weights the pack
+        left out (the protocol: last.pt) stops with an error naming them.
         """
         from trajbackdoor.experiments.pack import pack_results
 
-        summary = pack_results(results, out, partials=partials)
+        kept = () if weights.strip() == "none" else tuple(w.strip() for w in weights.split(",") if w.strip())
+        limit = None if no_size_limit else max_file_mb
+        summary = pack_results(results, out, partials=partials, weights=kept, max_file_mb=limit)
         nodes = ", ".join(f"{count} {kind}" for kind, count in sorted(summary.nodes.items())) or "no nodes"
+        largest, largest_name = summary.largest_file
         Console().print(
             f"packed {summary.runs} finished runs, {nodes}, {summary.partials} trainings in progress into {out} "
-            f"({summary.bytes / 1e6:.1f} MB; {summary.skipped_rebuilt} datasets left to be rebuilt)",
+            f"({summary.bytes / 1e6:.1f} MB, largest file {largest / 1e6:.2f} MB {largest_name}; "
+            f"{summary.dropped_weights} weight files left out, {summary.dropped_bytes / 1e6:.1f} MB; "
+            f"{summary.skipped_rebuilt} datasets left to be rebuilt)",
             highlight=False,
         )
 

@@ -7,11 +7,29 @@ A grid that runs across several sittings on machines that do not outlive them (t
 2 cores) keeps the second part and nothing else. :func:`pack_results` copies it:
 
 - every run record (``<recipe>/<run key>/``) and the results table;
-- every finished node except datasets and poisoned datasets; a training without its Lightning
-  checkpoint (only a training in progress resumes from one) but with its best and last weights, so
-  the clean model that every pending run is compared with is not trained again;
+- every finished node except datasets and poisoned datasets; a finished training without its
+  Lightning checkpoint (weights, optimizer and schedule state: only a training in progress resumes
+  from one) and, by default, with the weights a later grid reads of it: the best weights
+  (``best.pt``, 1.17 MB for the ``small`` model), which the defenses, the fine-tuning defenses,
+  the qualitative scenes and the baseline blocks read; the last weights are read only by a protocol
+  node evaluating the model (its ``<block>@last`` rows). A poisoned model's protocol nodes are done
+  in the packed runs, so it keeps its best weights alone; a clean model (a protocol's baseline) keeps
+  both, since every later grid evaluates it again (its 0 % run with a new trigger, TAR or noise),
+  and so does a training that no finished protocol has evaluated yet (a run killed between its
+  training and its evaluation). ``weights=("best", "last")`` keeps both everywhere, ``weights=()``
+  none but those (a pack for the report only: the report reads no weights);
 - with ``partials``, the trainings in progress (``.<key>.partial``) whole, so that they resume from
-  their last epoch instead of restarting.
+  their last epoch instead of restarting. Off by default: their checkpoint holds the optimizer state.
+
+A pack meant for git stays small by a guard: a file larger than ``max_file_mb`` (1.5 MB by default;
+a training in progress's ``last.ckpt`` is ~3.5 MB for the ``small`` model, the ``paper`` model's
+weights 5.9 MB) refuses the whole pack, naming the files, before anything is written; ``max_file_mb
+= None`` lifts it (a copy between machines, not for git).
+
+What was left out of a finished training is written into ``packed.json`` beside its ``node.json``,
+so that a later node that needs it fails with that reason (:func:`require_weights`) instead of
+reading a training without it as one that never had it: the protocol would otherwise evaluate the
+best weights alone and record a result without its ``@last`` blocks.
 
 The packed folder is a results folder: ``experiment run --out PACKED`` resumes the grid in it (it
 rebuilds the datasets first), and ``report PACKED`` writes its report, learning curves included.
@@ -19,19 +37,28 @@ rebuilds the datasets first), and ``report PACKED`` writes its report, learning 
 
 from __future__ import annotations
 
+import json
 import shutil
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.core.io import atomic_directory
-from trajbackdoor.experiments.registry import NODE_FILE
+from trajbackdoor.experiments.registry import NODE_FILE, NodeOutput
 from trajbackdoor.experiments.runner import CACHE_DIR
+from trajbackdoor.training.config import LAST_CHECKPOINT, WEIGHTS
 
 #: node kinds rebuilt from their configs (seeded, byte-identical), never packed
 REBUILT_KINDS = frozenset({"dataset", "poison"})
 #: what a finished training leaves out: the Lightning checkpoint (weights, optimizer and schedule state)
 FINISHED_TRAINING_SKIPS = frozenset({"run/checkpoints"})
+#: the weights a finished training keeps by default: the ones a later grid reads (see the module docstring)
+DEFAULT_WEIGHTS = ("best",)
+#: the largest file a pack for git takes (MB); the ``small`` model's weights are 1.17 MB
+DEFAULT_MAX_FILE_MB = 1.5
+#: beside a packed training's node.json: what the pack left out of it
+PACKED_FILE = "packed.json"
 
 
 @dataclass
@@ -42,52 +69,172 @@ class PackSummary:
     partials: int = 0
     skipped_rebuilt: int = 0
     bytes: int = 0
+    #: weight files left out of finished trainings (best.pt / last.pt), and their bytes
+    dropped_weights: int = 0
+    dropped_bytes: int = 0
+    #: the largest file packed (bytes) and its path relative to ``out``
+    largest_file: tuple[int, str] = (0, "")
 
 
-def _copy_tree(source: Path, target: Path, skip: frozenset[str] = frozenset()) -> int:
-    """Copy the files under ``source`` into ``target``, except those under a relative path in ``skip``;
-    returns the bytes copied."""
-    copied = 0
-    for path in sorted(source.rglob("*")):
-        relative = path.relative_to(source)
-        if not path.is_file() or any(relative.is_relative_to(skipped) for skipped in skip):
+def _files(source: Path, skip: frozenset[str] = frozenset()) -> list[Path]:
+    """The files under ``source``, relative to it, except those under a relative path in ``skip``."""
+    return [
+        path.relative_to(source)
+        for path in sorted(source.rglob("*"))
+        if path.is_file() and not any(path.relative_to(source).is_relative_to(skipped) for skipped in skip)
+    ]
+
+
+def _training_skips(weights: Sequence[str]) -> frozenset[str]:
+    return FINISHED_TRAINING_SKIPS | {f"run/{which}.pt" for which in WEIGHTS if which not in weights}
+
+
+def _done_with_last_weights(cache: Path) -> set[str]:
+    """The keys of the trainings whose last weights no later node reads: evaluated by a finished protocol node
+    (its ``model``) and the baseline of none (a clean model is evaluated again by every later grid)."""
+    evaluated, baselines = set(), set()
+    for record_file in (cache / "protocol").glob(f"*/{NODE_FILE}"):
+        try:
+            deps = json.loads(record_file.read_text()).get("deps", {})
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"{record_file}: unreadable node record ({exc})") from exc
+        for name, into in (("model", evaluated), ("baseline", baselines)):
+            if deps.get(name, {}).get("kind") == "train":
+                into.add(str(deps[name]["key"]))
+    return evaluated - baselines
+
+
+def _plan(
+    results: Path, partials: bool, weights: Sequence[str]
+) -> tuple[list[tuple[Path, Path]], dict[Path, list[str]], PackSummary]:
+    """What to copy, as (source file, path relative to the pack) pairs; per packed training node (relative
+    folder), the weight files left out of it; and the counts."""
+    cache = results / CACHE_DIR
+    summary = PackSummary(out=Path())
+    copies: list[tuple[Path, Path]] = []
+    dropped: dict[Path, list[str]] = {}
+    # the run records and the results table: everything outside the cache but temporaries
+    hidden = {entry.name for entry in results.iterdir() if entry.name.startswith(".")}
+    copies += [(results / f, f) for f in _files(results, frozenset({CACHE_DIR, *hidden}))]
+    summary.runs = sum(1 for _ in results.glob("*/*/result.json"))
+    done_with_last = _done_with_last_weights(cache)
+    for node in sorted(cache.glob("*/*")):
+        kind = node.parent.name
+        relative = Path(CACHE_DIR) / kind / node.name
+        if node.name.startswith("."):  # a node in progress (or a killed worker's temporary)
+            if partials and node.name.endswith(".partial"):
+                copies += [(node / f, relative / f) for f in _files(node)]
+                summary.partials += 1
+        elif not (node / NODE_FILE).exists():
             continue
-        destination = target / relative
-        destination.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(path, destination)
-        copied += path.stat().st_size
-    return copied
+        elif kind in REBUILT_KINDS:
+            summary.skipped_rebuilt += 1
+        else:
+            kept = weights if kind != "train" or node.name in done_with_last else WEIGHTS
+            skip = _training_skips(kept) if kind == "train" else frozenset()
+            copies += [(node / f, relative / f) for f in _files(node, skip)]
+            summary.nodes[kind] = summary.nodes.get(kind, 0) + 1
+            if kind == "train":
+                left = [f"{w}.pt" for w in WEIGHTS if w not in kept and (node / "run" / f"{w}.pt").exists()]
+                if left:
+                    dropped[relative] = left
+                    summary.dropped_weights += len(left)
+                    summary.dropped_bytes += sum((node / "run" / name).stat().st_size for name in left)
+    return copies, dropped, summary
 
 
-def pack_results(results: str | Path, out: str | Path, partials: bool = False) -> PackSummary:
+def pack_results(
+    results: str | Path,
+    out: str | Path,
+    partials: bool = False,
+    weights: Sequence[str] = DEFAULT_WEIGHTS,
+    max_file_mb: float | None = DEFAULT_MAX_FILE_MB,
+) -> PackSummary:
     """Copy the part of the results folder ``results`` that its grid cannot rebuild into ``out`` (new).
 
-    Written under a temporary name and renamed: ``out`` is complete or absent.
+    ``weights``: the weight files a finished training keeps (of ``best``, ``last``); ``max_file_mb``: refuse
+    the pack if a file to copy is larger (None: no limit). Written under a temporary name and renamed: ``out``
+    is complete or absent, and a refused pack writes nothing.
     """
     results, out = Path(results), Path(out)
     cache = results / CACHE_DIR
+    unknown = sorted(set(weights) - set(WEIGHTS))
+    if unknown:
+        raise ConfigError(f"--weights: unknown weights {', '.join(unknown)}; use some of {', '.join(WEIGHTS)}")
     if not cache.is_dir():
         raise ConfigError(f"{results}: not a results folder of `experiment run` (no {CACHE_DIR}/)")
     if out.exists():
         raise ConfigError(f"{out}: exists; pack into a new folder")
-    summary = PackSummary(out=out)
+    copies, dropped, summary = _plan(results, partials, weights)
+    summary.out = out
+    sizes = [(source.stat().st_size, str(relative)) for source, relative in copies]
+    if max_file_mb is not None:
+        large = sorted((size, name) for size, name in sizes if size > max_file_mb * 1e6)
+        if large:
+            shown = "; ".join(f"{name} ({size / 1e6:.2f} MB)" for size, name in large[-5:][::-1])
+            more = f" and {len(large) - 5} more" if len(large) > 5 else ""
+            checkpoints = any(Path(name).name == Path(LAST_CHECKPOINT).name for _, name in large)
+            hint = (
+                "the trainings in progress (--partials) carry their optimizer state: leave them out for git"
+                if checkpoints
+                else "larger models' weights"
+            )
+            raise ConfigError(
+                f"{results}: {len(large)} file(s) over the pack's limit of {max_file_mb:g} MB: {shown}{more} "
+                f"({hint}); pass --max-file-mb with a larger limit, or --no-size-limit for a copy between machines "
+                "that is not for git"
+            )
     with atomic_directory(out) as tmp:
-        # the run records and the results table: everything outside the cache but temporaries
-        hidden = {entry.name for entry in results.iterdir() if entry.name.startswith(".")}
-        summary.bytes += _copy_tree(results, tmp, frozenset({CACHE_DIR, *hidden}))
-        summary.runs = sum(1 for _ in results.glob("*/*/result.json"))
-        for node in sorted(cache.glob("*/*")):
-            kind = node.parent.name
-            target = tmp / CACHE_DIR / kind / node.name
-            if node.name.startswith("."):  # a node in progress (or a killed worker's temporary)
-                if partials and node.name.endswith(".partial"):
-                    summary.bytes += _copy_tree(node, target)
-                    summary.partials += 1
-            elif not (node / NODE_FILE).exists():
-                continue
-            elif kind in REBUILT_KINDS:
-                summary.skipped_rebuilt += 1
-            else:
-                summary.bytes += _copy_tree(node, target, FINISHED_TRAINING_SKIPS if kind == "train" else frozenset())
-                summary.nodes[kind] = summary.nodes.get(kind, 0) + 1
+        for source, relative in copies:
+            destination = tmp / relative
+            destination.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(source, destination)
+        for node, names in dropped.items():
+            record = {
+                "dropped": [f"run/{name}" for name in names],
+                "why": "left out by `experiment pack` (--weights); the original results folder has them",
+            }
+            (tmp / node / PACKED_FILE).write_text(json.dumps(record, indent=2) + "\n")
+    summary.bytes = sum(size for size, _ in sizes)
+    summary.largest_file = max(sizes, default=(0, ""))
     return summary
+
+
+#: node kind -> its training dependencies -> the weights it reads of them (see :func:`require_packed_inputs`)
+WEIGHTS_READ: dict[str, dict[str, tuple[str, ...]]] = {
+    "protocol": {"model": ("best", "last"), "baseline": ("best",)},
+    "defense": {"model": ("best",)},
+    "qualitative": {"model": ("best",)},
+}
+
+
+def require_packed_inputs(kind: str, inputs: Mapping[str, NodeOutput]) -> None:
+    """Before a node of ``kind`` runs: refuse it if a training it reads (``inputs``: its finished dependencies)
+    was packed without the weights it reads (:data:`WEIGHTS_READ`)."""
+    for name, weights in WEIGHTS_READ.get(kind, {}).items():
+        if name in inputs and "run" in inputs[name].result:
+            require_weights(inputs[name].file("run"), weights)
+
+
+def require_weights(run_dir: str | Path, weights: Sequence[str]) -> None:
+    """Refuse a training packed without some of ``weights`` (``best``, ``last``), naming what was left out.
+
+    The runner calls it before a node that reads a training (:func:`require_packed_inputs`), so that a pack
+    without the last weights is a clear error, not a result without its ``@last`` blocks. A training that
+    never had ``last.pt`` (trained before it was kept) has no ``packed.json`` and passes.
+    """
+    record_file = Path(run_dir).parent / PACKED_FILE
+    if not record_file.is_file():
+        return
+    try:
+        dropped = {Path(name).name for name in json.loads(record_file.read_text()).get("dropped", [])}
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{record_file}: unreadable pack record ({exc})") from exc
+    missing = [which for which in weights if f"{which}.pt" in dropped]
+    if missing:
+        files = ", ".join(f"{which}.pt" for which in missing)
+        raise ConfigError(
+            f"{Path(run_dir)}: {files} left out when this results folder was packed (experiment pack --weights); "
+            f"this node needs it: pack the original results again with --weights {','.join(WEIGHTS)}, or delete "
+            f"{Path(run_dir).parent} to train the model again"
+        )

@@ -167,6 +167,9 @@ def execute_node(spec: NodeSpec, cache: str, threads: int = 1) -> dict[str, Any]
             raise ConfigError(f"{node_dir(cache_path, kind, key)}: dependency {name!r} is not done")
         record = read_node(cache_path, kind, key)
         inputs[name] = NodeOutput(node_dir(cache_path, kind, key), record["result"], record["config"])
+    from trajbackdoor.experiments.pack import require_packed_inputs
+
+    require_packed_inputs(spec.kind, inputs)
     final.parent.mkdir(parents=True, exist_ok=True)
     resumable = spec.kind in RESUMABLE_KINDS
     tmp = partial_dir(final) if resumable else _temporary_dir(final)
