@@ -92,7 +92,8 @@ def _training_skips(weights: Sequence[str]) -> frozenset[str]:
 def _done_with_last_weights(cache: Path) -> set[str]:
     """The keys of the trainings whose last weights no later node reads: evaluated by a finished protocol node
     (its ``model``) and the baseline of none (a clean model is evaluated again by every later grid)."""
-    evaluated, baselines = set(), set()
+    evaluated: set[str] = set()
+    baselines: set[str] = set()
     for record_file in (cache / "protocol").glob(f"*/{NODE_FILE}"):
         try:
             deps = json.loads(record_file.read_text()).get("deps", {})
