@@ -19,9 +19,9 @@ import torch
 from numpy.typing import NDArray
 
 from trajbackdoor.core.errors import ConfigError
-from trajbackdoor.data.torch_data import ArraySource, BatchedSamples, BatchSampler, source_length, take_arrays
+from trajbackdoor.data.torch_data import ArraySource, source_length, take_arrays
 from trajbackdoor.models.base import BATCH_ARRAYS, Batch
-from trajbackdoor.training.inference import predict
+from trajbackdoor.training.inference import batched_outputs, predict
 
 #: Default samples per forward pass.
 BATCH_SIZE = 256
@@ -77,16 +77,7 @@ def model_outputs(
     """``method(batch)`` (a bound method of ``model``, e.g. ``model.embed``) over ``indices``, in eval mode."""
     n = source_length(source)
     indices = np.arange(n, dtype=np.int64) if indices is None else np.asarray(indices, dtype=np.int64)
-    samples = BatchedSamples(source)
-    parts: list[NDArray[np.float32]] = []
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.inference_mode():
-            for chunk in BatchSampler(indices, batch_size, shuffle=False):
-                parts.append(method(samples[chunk]).float().cpu().numpy())
-    finally:
-        model.train(was_training)
+    parts = batched_outputs(model, source, indices, lambda batch: method(batch).float().cpu().numpy(), batch_size)
     if not parts:
         return np.zeros((0,), dtype=np.float32)
     return np.concatenate(parts).astype(np.float32)

@@ -37,10 +37,10 @@ from sklearn.preprocessing import StandardScaler
 from trajbackdoor.attack.setting import AttackSetting
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.data.dataset import load_dataset
-from trajbackdoor.data.torch_data import ArraySource, BatchedSamples
+from trajbackdoor.data.torch_data import ArraySource
 from trajbackdoor.evaluation import metrics
 from trajbackdoor.evaluation.protocols import original_future, test_indices
-from trajbackdoor.training.inference import load_run, predict
+from trajbackdoor.training.inference import batched_outputs, load_run, predict
 
 #: A TAR whose final position is at most this far from the true one cannot show a followed backdoor.
 MIN_TAR_DEVIATION_M = 5.0
@@ -72,17 +72,8 @@ def probe_accuracy(features: NDArray[np.floating], labels: NDArray[np.integer], 
 
 
 def _embeddings(model: torch.nn.Module, source: ArraySource, rows: NDArray[np.int64], batch_size: int) -> NDArray:
-    samples = BatchedSamples(source)
-    parts = []
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.inference_mode():
-            for start in range(0, len(rows), batch_size):
-                parts.append(model.embed(samples[rows[start : start + batch_size]]).float().numpy())  # type: ignore[operator]
-    finally:
-        model.train(was_training)
-    return np.concatenate(parts)
+    embed: Any = model.embed
+    return np.concatenate(batched_outputs(model, source, rows, lambda batch: embed(batch).float().numpy(), batch_size))
 
 
 def trigger_sensitivity(

@@ -7,9 +7,9 @@ loading a run needs neither Lightning nor the training loop.
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from trajbackdoor.core.errors import ConfigError, DataError, ModelError
 from trajbackdoor.data.torch_data import ArraySource, BatchedSamples, BatchSampler, describe, source_length
+from trajbackdoor.models.base import Batch
 from trajbackdoor.training.config import (
     BEST_FILE,
     MODEL_FILE,
@@ -26,6 +27,9 @@ from trajbackdoor.training.config import (
     check_compatible,
     read_config,
 )
+
+#: What a step of :func:`batched_outputs` keeps of a batch.
+Output = TypeVar("Output")
 
 
 def weights_file(run_dir: str | Path, weights: str = "best") -> Path:
@@ -120,23 +124,45 @@ def predict(
     indices = np.arange(n_total, dtype=np.int64) if indices is None else np.asarray(indices, dtype=np.int64)
     if len(indices) and (indices.min() < 0 or indices.max() >= n_total):
         raise DataError(f"{describe(data)}: sample index out of range for {n_total} samples")
+
+    def step(batch: Batch) -> tuple[NDArray, NDArray]:
+        prediction = model(batch)
+        return prediction.xy.float().cpu().numpy(), prediction.probs.float().cpu().numpy()
+
+    parts = batched_outputs(model, data, indices, step, batch_size, device, progress)
+    if not parts:
+        raise DataError(f"{describe(data)}: no samples to predict")
+    xy_parts, prob_parts = zip(*parts, strict=True)
+    return {"xy": np.concatenate(xy_parts).astype(np.float32), "probs": np.concatenate(prob_parts).astype(np.float32)}
+
+
+def batched_outputs(
+    model: torch.nn.Module,
+    data: ArraySource,
+    indices: NDArray[np.integer],
+    step: Callable[[Batch], Output],
+    batch_size: int = 256,
+    device: str | torch.device = "cpu",
+    progress: bool = False,
+) -> list[Output]:
+    """``step(batch)`` over ``indices`` of ``data`` in order, batch by batch: the project's one inference loop.
+
+    The model is in eval mode and inference mode for the loop and back in its own mode after it;
+    ``step`` gets each batch on ``device`` and returns what to keep of it (predictions, embeddings,
+    attention weights), so that predicting and every defense's model access share one loop.
+    """
     samples = BatchedSamples(data)
     sampler = BatchSampler(indices, batch_size, shuffle=False)
-    xy_parts: list[NDArray] = []
-    prob_parts: list[NDArray] = []
+    outputs: list[Output] = []
     was_training = model.training
     model.eval().to(device)
     try:
         with torch.inference_mode():
             for chunk in _progress(sampler, len(sampler), progress, "predict"):
-                prediction = model(samples[chunk].to(device))
-                xy_parts.append(prediction.xy.float().cpu().numpy())
-                prob_parts.append(prediction.probs.float().cpu().numpy())
+                outputs.append(step(samples[chunk].to(device)))
     finally:
         model.train(was_training)
-    if not xy_parts:
-        raise DataError(f"{describe(data)}: no samples to predict")
-    return {"xy": np.concatenate(xy_parts).astype(np.float32), "probs": np.concatenate(prob_parts).astype(np.float32)}
+    return outputs
 
 
 def _progress(items: Iterable[Any], total: int, enabled: bool, label: str) -> Iterable[Any]:
