@@ -22,9 +22,9 @@ from rich.console import Console
 
 from attack_data import scratch, tiny_sumo
 from trajbackdoor.cli.app import build_app
-from trajbackdoor.cli.data_info import render
 from trajbackdoor.data.dataset import Dataset, load_dataset
 from trajbackdoor.report.summary import summarize_dataset
+from trajbackdoor.report.terminal import print_dataset_summary as render
 
 EXE = Path(sys.executable).with_name("trajbackdoor")
 REPO = Path(__file__).resolve().parents[1]

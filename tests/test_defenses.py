@@ -445,7 +445,7 @@ def test_demo_defenses_write_and_print_both_reports(
 ) -> None:
     from rich.console import Console
 
-    from trajbackdoor.cli.defend import run_demo_defenses
+    from trajbackdoor.demo import run_demo_defenses
 
     console = Console(record=True, width=200)
     outcomes = run_demo_defenses(three_groups[1], tmp_path, console)

@@ -18,7 +18,7 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 from rich.table import Table
@@ -34,6 +34,9 @@ from trajbackdoor.experiments.recipes import (
 )
 from trajbackdoor.experiments.runner import CACHE_DIR, run_dir, run_recipe
 from trajbackdoor.experiments.tasks import Node, node_dir
+
+if TYPE_CHECKING:
+    from trajbackdoor.defenses.runner import DefenseOutcome
 
 PROTOCOL_BLOCKS = ("clean", "trigger", "trigger_vs_gt", "baseline_trigger", "poisoned_val")
 PROTOCOL_METRICS = {
@@ -77,8 +80,6 @@ def run_demo(out: Path, scale_name: str = "demo", jobs: int = 2, console: Consol
     _protocol_table(results, scale.name, setting.trigger, setting.response, console)
     _learning_curve(poisoned_run, out, console)
     console.rule("defenses on the poisoned validation split")
-    from trajbackdoor.cli.defend import run_demo_defenses
-
     defenses_dir = out / "defenses"
     if not defenses_dir.exists():
         tmp = out / ".defenses.tmp"
@@ -101,14 +102,14 @@ def run_demo(out: Path, scale_name: str = "demo", jobs: int = 2, console: Consol
 
 
 def _describe_data(clean_data: Path, poisoned_data: Path, out: Path, console: Console) -> None:
-    from trajbackdoor.cli.data_info import render
     from trajbackdoor.data.dataset import load_dataset
     from trajbackdoor.report.scenes import plot_dataset_scene
     from trajbackdoor.report.summary import summarize_dataset
+    from trajbackdoor.report.terminal import print_dataset_summary
 
     console.rule("the simulated data")
     clean = load_dataset(clean_data)
-    render(summarize_dataset(clean), console)
+    print_dataset_summary(summarize_dataset(clean), console)
     poisoned = load_dataset(poisoned_data)
     assert poisoned.manifest is not None
     scene = plot_dataset_scene(clean, int(clean.split_indices("train")[0]), out / "scene.png")
@@ -227,3 +228,24 @@ def _fmt(value: Any) -> str:
     if isinstance(value, float):
         return "n/a" if value != value else f"{value:.3f}"
     return str(value)
+
+
+def run_demo_defenses(data: Path, out_root: Path, console: Console, split: str = "train") -> dict[str, DefenseOutcome]:
+    """Off-road and clustering on a (poisoned) dataset, for ``trajbackdoor demo``: write and print each.
+
+    Writes ``out_root/defense-offroad`` and ``out_root/defense-clustering``; k-means runs for
+    k = 2..min(50, N / 4) so that small demo splits still work.
+    """
+    from trajbackdoor.data.dataset import load_dataset
+    from trajbackdoor.defenses.runner import defend_to_directory
+    from trajbackdoor.report.terminal import print_defense_outcome
+
+    dataset = load_dataset(data)
+    n = len(dataset.split_indices(split))
+    plans: dict[str, dict[str, Any]] = {"offroad": {}, "clustering": {"k_max": max(2, min(50, n // 4))}}
+    outcomes = {}
+    for name, options in plans.items():
+        outcome = defend_to_directory(name, dataset, out_root / f"defense-{name}", split=split, options=options)
+        print_defense_outcome(outcome, console)
+        outcomes[name] = outcome
+    return outcomes

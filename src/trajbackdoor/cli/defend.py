@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.report.terminal import _fmt, print_defense_outcome
 
 if TYPE_CHECKING:  # imported in the commands: building the CLI stays light
-    from trajbackdoor.defenses.runner import DefenseOutcome
+    pass
 
 console = Console()
 
@@ -53,7 +54,7 @@ def register(app: CliApp) -> None:
             check_retrainable(name, run)
         dataset = load_dataset(data)
         outcome = defend_to_directory(name, dataset, out, split=split, run_dir=run, options=options)
-        print_outcome(outcome, console)
+        print_defense_outcome(outcome, console)
         if retrain:
             from trajbackdoor.defenses.retrain import retrain_after_removal
 
@@ -66,43 +67,3 @@ def register(app: CliApp) -> None:
                 f"{_fmt(record.get('clean_minADE_1_before'))} -> {_fmt(record.get('clean_minADE_1_after'))}"
             )
         console.print(f"wrote {out}")
-
-
-def run_demo_defenses(data: Path, out_root: Path, console: Console, split: str = "train") -> dict[str, DefenseOutcome]:
-    """Off-road and clustering on a (poisoned) dataset, for ``trajbackdoor demo``: write and print each.
-
-    Writes ``out_root/defense-offroad`` and ``out_root/defense-clustering``; k-means runs for
-    k = 2..min(50, N / 4) so that small demo splits still work.
-    """
-    from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.defenses.runner import defend_to_directory
-
-    dataset = load_dataset(data)
-    n = len(dataset.split_indices(split))
-    plans: dict[str, dict[str, Any]] = {"offroad": {}, "clustering": {"k_max": max(2, min(50, n // 4))}}
-    outcomes = {}
-    for name, options in plans.items():
-        outcome = defend_to_directory(name, dataset, out_root / f"defense-{name}", split=split, options=options)
-        print_outcome(outcome, console)
-        outcomes[name] = outcome
-    return outcomes
-
-
-def print_outcome(outcome: DefenseOutcome, console: Console) -> None:
-    """The report's summary and, for a poisoned dataset, its scores against the manifest."""
-    report = outcome.report
-    console.print(f"[bold]{report.defense}[/] on {report.split}: {len(report)} samples, {report.n_flagged} flagged")
-    for key, value in report.summary.items():
-        console.print(f"  {key}: {_fmt(value)}")
-    if outcome.evaluation is not None:
-        ev = outcome.evaluation
-        console.print(
-            f"  vs manifest: precision {_fmt(ev.precision)}  recall {_fmt(ev.recall)}  AUROC {_fmt(ev.auroc)}  "
-            f"inspected for 90 % recall {_fmt(ev.inspected_share_for_recall.get('0.9'))}"
-        )
-
-
-def _fmt(value: Any) -> str:
-    if isinstance(value, float):
-        return "n/a" if value != value else f"{value:.4g}"
-    return "n/a" if value is None else str(value)
