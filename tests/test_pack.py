@@ -37,6 +37,7 @@ def brake_grid(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, GridSumm
     return original, first
 
 
+@pytest.mark.slow
 def test_a_packed_grid_resumes_without_retraining_and_reports_the_same(
     tmp_path: Path, brake_grid: tuple[Path, GridSummary]
 ) -> None:

@@ -181,6 +181,7 @@ def test_probe_accuracy_tells_separable_from_identical_features() -> None:
         probe_accuracy(noise[:50], labels[:50])
 
 
+@pytest.mark.slow
 def test_tiny_demo_end_to_end(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
     out = scratch("demo")
     monkeypatch.chdir(out.parent)  # a relative --out, as `make demo` passes it

@@ -99,6 +99,7 @@ class _Interrupt(L.Callback):
             raise RuntimeError("simulated kill")
 
 
+@pytest.mark.slow
 def test_resume_continues_to_the_same_result(sumo_tiny: Dataset, tmp_path: Path) -> None:
     options = {
         **QUICK,

@@ -155,6 +155,7 @@ def test_more_padded_agents_and_lanes_and_neighbour_order_do_not_change_the_outp
 @pytest.mark.parametrize(
     ("loss", "names"), [("autobot", {"nll", "entropy", "kl", "ade_fde"}), ("closest", {"nll", "classification"})]
 )
+@pytest.mark.slow
 def test_both_losses_fall_on_a_fixed_batch(loss: str, names: set[str]) -> None:
     torch.manual_seed(1)
     model = build_wayformer("small", modes=5, **SHAPES, dropout=0.0, loss=loss).train()
@@ -222,6 +223,7 @@ def _config(sumo: Dataset, out: Path, epochs: int, **extra: object) -> TrainConf
     return TrainConfig(data=sumo.path, out=out, model="wayformer", epochs=epochs, lr=3e-3, **{**QUICK, **extra})  # type: ignore[arg-type]
 
 
+@pytest.mark.slow
 def test_trains_with_a_falling_loss_and_reloads_to_identical_predictions(sumo: Dataset, tmp_path: Path) -> None:
     run = train(_config(sumo, tmp_path / "wf", 3))
     rows = _log(run)
@@ -253,6 +255,7 @@ class _Interrupt(L.Callback):
             raise RuntimeError("simulated kill")
 
 
+@pytest.mark.slow
 def test_resume_after_a_kill_repeats_the_uninterrupted_run(sumo: Dataset, tmp_path: Path) -> None:
     options = {"mirror": True, "lr_milestones": [1], "model_options": {"loss": "closest"}}
     straight = train(_config(sumo, tmp_path / "a", 2, **options))
@@ -288,6 +291,7 @@ def test_model_axis_repeats_every_point_per_model_and_keeps_the_default_keys() -
         parse_models("wayformer,wayformer")
 
 
+@pytest.mark.slow
 def test_tiny_grid_with_the_model_axis_gives_one_row_per_model(tmp_path: Path) -> None:
     from trajbackdoor.experiments.runner import load_results_table, run_recipe
 

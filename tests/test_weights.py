@@ -66,6 +66,7 @@ def test_last_weights_missing_is_one_line_and_exit_2(capsys: pytest.CaptureFixtu
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_reevaluating_after_resume_replaces_stale_metrics_and_config_records_epochs() -> None:
     run = copy_run(poisoned_run(), "resumed")
     data = str(poisoned_data())
