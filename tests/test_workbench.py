@@ -28,7 +28,9 @@ from trajbackdoor.models.baselines import ConstantVelocity
 from trajbackdoor.training.inference import predict
 from trajbackdoor.workbench.browser import Browser, find_chromium
 from trajbackdoor.workbench.marks import score_marks
-from trajbackdoor.workbench.page import page_order
+from trajbackdoor.workbench.page import js_call, page_order
+from trajbackdoor.workbench.payload import simplified_polylines
+from trajbackdoor.workbench.sources import load_source
 
 HOSTILE_RUN = '<img src=x onerror="window.__pwned=1">run'
 HOSTILE_ID = "<script>window.__pwned=2</script>&amp;<b>id</b>"
@@ -305,3 +307,33 @@ def test_bad_inputs_exit_2_name_the_problem_and_write_nothing(
         assert message in " ".join(err.split()) and len(err.strip().splitlines()) == 1, err
         assert not (tmp_path / "page").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["episode", "evaluation-without-predictions", "marks.csv"]
+
+
+def test_lanes_are_simplified_in_decimetres_and_short_lanes_dropped() -> None:
+    xy = np.zeros((1, 3, 20, 2), np.float32)
+    xy[0, :, :, 0] = np.linspace(0.0, 38.0, 20)  # straight along +x, 2 m apart
+    xy[0, 1, :, 1] = 3.5
+    xy[0, 2, :10, 1] = 0.1 * np.arange(10) ** 2  # a bend: its points stay
+    valid = np.ones((1, 3, 20), bool)
+    valid[0, 1, 1:] = False  # one valid point: not a lane
+    valid[0, 2, 10:] = False
+    lanes = simplified_polylines(xy, valid)[0]
+    assert len(lanes) == 2 and lanes[0] == [0, 0, 380, 0]
+    assert lanes[1][:2] == [0, 0] and lanes[1][-2:] == [180, 81] and len(lanes[1]) > 4
+    assert js_call("f", {"id": "</script><b>"}) == 'f({"id":"\\u003c/script>\\u003cb>"});\n'
+
+
+def test_plain_evaluation_has_one_panel_scored_by_clean_min_ade(evaluation_dir: Path, tmp_path: Path) -> None:
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    for name in ("metrics.json", "predictions.npz"):
+        shutil.copy(evaluation_dir / name, plain / name)
+    payload = load_source(plain)
+    assert [p.title for p in payload.panels] == ["clean input"] and payload.poisoned is None
+    with np.load(plain / "predictions.npz") as saved:
+        truth = load_dataset(json.loads((plain / "metrics.json").read_text())["dataset"]).take(saved["index"])
+        error = np.linalg.norm(saved["xy"] - truth["fut_xy"][:, None, 0], axis=-1)  # [N, K, T]
+        valid = truth["fut_valid"][:, None, 0]
+        expected = ((error * valid).sum(-1) / valid.sum(-1)).min(-1)
+    assert payload.score_name == "clean minADE (m)"
+    np.testing.assert_allclose(payload.scores, expected, rtol=1e-5)

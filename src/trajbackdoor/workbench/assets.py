@@ -495,6 +495,8 @@ JS = r"""
     tb.className = truth ? 'badge ' + (truth.poisoned ? 'poisoned' : 'clean') : '';
   }
   function render(pos) {
+    if (pos === undefined || !S.chunks[chunkOf(pos)]) { return; }
+    if (!S.view) { fitView(pos); }
     var truth = S.reveal ? truthOf(pos) : null;
     for (var k = 0; k < S.svgs.length; k++) { drawPanel(k, pos, truth); }
     showCaption(pos);
@@ -610,6 +612,7 @@ JS = r"""
       });
       if (ix.clusterDefault !== null) { $('cluster-k').value = String(ix.clusterDefault); fillClusters(); }
     }
+    if (!ix.flagged) { $('mark-filter').querySelector('option[value="flagged"]').remove(); }
     if (!ix.hasTruth) { $('reveal').disabled = true; $('reveal').parentNode.title = 'no manifest: nothing to reveal'; }
   }
   function onKey(e) {

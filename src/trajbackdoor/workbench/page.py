@@ -42,9 +42,15 @@ def page_order(scores: np.ndarray) -> np.ndarray:
     return np.argsort(key, kind="stable")
 
 
-def js_call(function: str, *args: Any) -> str:
-    """``function(arg, ...);`` with each argument as JSON safe inside a page (no ``<``, ASCII only)."""
+def js_call(function: str, *args: Any, parse: bool = False) -> str:
+    """``function(arg, ...);`` with each argument as JSON safe inside a page (no ``<``, ASCII only).
+
+    ``parse``: the last argument as ``JSON.parse("...")``: V8 parses JSON faster than an object literal
+    of the same data (its own advice for large data), which is what a chunk of scenes is.
+    """
     parts = [json.dumps(arg, ensure_ascii=True, separators=(",", ":"), allow_nan=False) for arg in args]
+    if parse and parts:
+        parts[-1] = f"JSON.parse({json.dumps(parts[-1])})"
     return f"{function}({','.join(parts)});\n".replace("<", "\\u003c")
 
 
@@ -109,11 +115,15 @@ def write_page(
         for c in track(chunks, description="workbench", transient=True, disable=not progress):
             items = order[c * chunk_size : (c + 1) * chunk_size].astype(np.int64)
             scenes = {"panels": [encode_panel_items(panel, items) for panel in payload.panels]}
-            (tmp / "data" / f"chunk-{c:05d}.js").write_text(js_call("TBW.chunk", c, scenes), encoding="ascii")
+            (tmp / "data" / f"chunk-{c:05d}.js").write_text(
+                js_call("TBW.chunk", c, scenes, parse=True), encoding="ascii"
+            )
             if payload.poisoned is not None:
                 truth = {
                     "poisoned": payload.poisoned[items].astype(int).tolist(),
                     "panels": [encode_panel_truth(panel, items) for panel in payload.panels],
                 }
-                (tmp / "data" / f"truth-{c:05d}.js").write_text(js_call("TBW.truth", c, truth), encoding="ascii")
+                (tmp / "data" / f"truth-{c:05d}.js").write_text(
+                    js_call("TBW.truth", c, truth, parse=True), encoding="ascii"
+                )
     return out

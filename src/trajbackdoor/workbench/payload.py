@@ -98,6 +98,41 @@ class WorkbenchPayload:
     def __len__(self) -> int:
         return len(self.sample_ids)
 
+    def select(self, keep: NDArray[np.integer]) -> WorkbenchPayload:
+        """The payload of the items ``keep`` (in that order)."""
+        keep = np.asarray(keep, dtype=np.int64)
+
+        def rows(values: Any) -> Any:
+            return None if values is None else np.asarray(values)[keep]
+
+        panels = [
+            Panel(
+                title=p.title,
+                scenes=p.scenes.select(keep),
+                present=np.asarray(p.present)[keep],
+                predictions=[PredictionSet(s.name, s.xy[keep], s.probs[keep]) for s in p.predictions],
+                tar_xy=rows(p.tar_xy),
+                trigger_slot=rows(p.trigger_slot),
+                original_future_xy=rows(p.original_future_xy),
+                drivable=None if p.drivable is None else [p.drivable[i] for i in keep.tolist()],
+            )
+            for p in self.panels
+        ]
+        return WorkbenchPayload(
+            kind=self.kind,
+            title=self.title,
+            source=self.source,
+            facts={**self.facts, "samples": str(len(keep))},
+            sample_ids=self.sample_ids[keep],
+            splits=self.splits[keep],
+            scores=self.scores[keep],
+            score_name=self.score_name,
+            panels=panels,
+            flagged=rows(self.flagged),
+            clusters={k: np.asarray(v)[keep] for k, v in self.clusters.items()},
+            poisoned=rows(self.poisoned),
+        )
+
     def __post_init__(self) -> None:
         n = len(self.sample_ids)
         for name in ("splits", "scores"):
