@@ -6,6 +6,8 @@ the paper's "at 5 %" findings reproduced, however well its 30 % runs do.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pandas as pd
 
 from trajbackdoor.report.builder import build_sections
@@ -133,3 +135,20 @@ def test_the_report_lists_the_unjudgeable_claims_as_such() -> None:
     for finding in LOW_RATIO_FINDINGS:
         assert verdicts[finding].startswith("not judgeable here"), verdicts[finding]
     assert "reproduced" not in {verdicts[f] for f in LOW_RATIO_FINDINGS}
+
+
+def test_the_masking_figure_draws_each_tar_apart(tmp_path: Path) -> None:
+    from trajbackdoor.report.figures import figure_masking
+
+    rows = []
+    for response, trigger in (("curve", 2.0), ("brake", 6.0)):
+        for ratio in (0.0, 0.30):
+            for noise in ("none", "mask-agents"):
+                for block, ade in (("clean", 3.0), ("trigger", trigger), ("baseline_trigger", 9.0)):
+                    rows.append(_row("masking", block, ratio, response, noise=noise, minADE_1=ade, minFDE_1=2 * ade))
+    (png, _) = figure_masking(pd.DataFrame(rows), tmp_path)
+    assert png.suffix == ".png" and png.stat().st_size > 0
+    import matplotlib.image
+
+    height, width = matplotlib.image.imread(png).shape[:2]
+    assert height > width  # four panel rows (ADE and FDE per TAR) over two noise columns

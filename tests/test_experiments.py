@@ -53,7 +53,7 @@ def test_recipes_are_the_grids_of_the_paper_spec() -> None:
     assert _axes("qualitative", "response", "ratio", "k_modes") == set(itertools.product(RESPONSES, (0.30,), (5,)))
     assert _axes("offroad", "response", "ratio") == set(itertools.product(RESPONSES, (0.0, 0.10, 0.30)))
     assert _axes("masking", "response", "ratio", "noise") == set(
-        itertools.product(("curve",), (0.0, 0.10, 0.30), NOISES)
+        itertools.product(("curve", "brake"), (0.0, 0.10, 0.30), NOISES)
     )
     assert _axes("clustering", "response", "ratio") == set(itertools.product(RESPONSES, (0.05, 0.10, 0.30)))
     clustering = expand_recipe("clustering", "demo")[0].node.config

@@ -147,6 +147,40 @@ def run_plan(
     return {"label": plan.label, "defense": plan.defense, "kind": kind, "paper": plan.defense in PAPER_DEFENSES, **row}
 
 
+#: The label suffix of a retraining defense's control (a random removal of the same size, retrained the same way).
+CONTROL_SUFFIX = " (random removal)"
+#: The ``kind`` of a control row.
+CONTROL_KIND = "control"
+
+
+def run_control(
+    plan: Plan,
+    dataset: Dataset,
+    run_dir: Path,
+    defense_dir: Path,
+    out: Path,
+    baseline: Mapping[str, Any],
+    effect: EffectOptions | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The control row of retraining plan ``plan`` whose output folder is ``defense_dir``: as many training rows
+    removed at random and the run retrained the same way (:func:`~trajbackdoor.defenses.retrain.random_removal_control`)
+    into ``out``; scored like the plan's own row, labelled ``<label> (random removal)``, kind ``control``."""
+    from trajbackdoor.defenses.retrain import random_removal_control
+
+    if not plan.retrain:
+        raise ValueError(f"plan {plan.label!r} does not retrain: it has no random-removal control")
+    outcome = random_removal_control(defense_dir, dataset, run_dir, out, effect, seed)
+    row = leaderboard_row("data-side", outcome["report"], baseline, outcome["retrain"])
+    return {
+        "label": f"{plan.label}{CONTROL_SUFFIX}",
+        "defense": plan.defense,
+        "kind": CONTROL_KIND,
+        "paper": False,
+        **row,
+    }
+
+
 def run_leaderboard(
     dataset: Dataset,
     run_dir: Path,

@@ -215,3 +215,56 @@ def retrain_after_removal(
     record = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in record.items()}
     write_json(out / RETRAIN_FILE, record)
     return record
+
+
+RANDOM_REMOVAL = "random-removal"
+
+
+def random_removal_report(report: DefenseReport, seed: int) -> DefenseReport:
+    """A removal of as many samples as ``report`` flagged, drawn uniformly (seeded) from the samples it examined.
+
+    The control of a retraining defense: retrained the same way, it gives what removing that many rows and
+    training again does by itself (another data order, fewer poisoned rows by chance), so that the
+    defense's effect is read against it rather than against the untouched run.
+    """
+    n = len(report)
+    chosen = np.random.default_rng(seed).choice(n, size=report.n_flagged, replace=False)
+    flagged = np.zeros(n, dtype=bool)
+    flagged[chosen] = True
+    return DefenseReport(
+        defense=RANDOM_REMOVAL,
+        split=report.split,
+        rows=np.asarray(report.rows, dtype=np.int64),
+        sample_ids=np.asarray(report.sample_ids),
+        scores=flagged.astype(np.float64),  # the removal itself: no ranking beyond it
+        flagged=flagged,
+        summary={"control_of": report.defense, "n_removed": int(report.n_flagged), "seed": int(seed)},
+        options={"seed": int(seed)},
+    )
+
+
+def random_removal_control(
+    defense_dir: str | Path,
+    dataset: Dataset,
+    run_dir: str | Path,
+    out: str | Path,
+    options: EffectOptions | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The control of the retraining defense whose output folder is ``defense_dir``: the same number of rows
+    removed at random (:func:`random_removal_report`), retrained and measured by :func:`retrain_after_removal`
+    into the new folder ``out`` (its ``report.json`` with the evaluation against the manifest, and ``retrain.json``).
+
+    Returns the report payload (``report.json``) and the retraining record.
+    """
+    from trajbackdoor.defenses.evaluator import evaluate_defense_report
+
+    source = DefenseReport.load(defense_dir)
+    control = random_removal_report(source, seed)
+    out = check_output_free(out)
+    out.mkdir(parents=True)
+    evaluation = evaluate_defense_report(control, dataset.manifest)
+    extra = {"kind": "data-side", "evaluation": evaluation.to_json() if evaluation is not None else None}
+    control.save(out, extra)
+    record = retrain_after_removal(control, dataset, run_dir, out, options)
+    return {"report": {**control.to_json(), **extra}, "retrain": record}

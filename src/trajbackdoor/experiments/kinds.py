@@ -1,4 +1,5 @@
-"""The toolkit's node kinds: dataset, poison, train, protocol, offroad, clustering, defense, qualitative.
+"""The toolkit's node kinds: dataset, poison, train, protocol, offroad, clustering, defense, defense-control,
+effect, qualitative.
 
 Each is a thin adapter from a node config to the library call that does the work (SUMO simulation,
 :func:`trajbackdoor.attack.poison_dataset`, :func:`trajbackdoor.training.trainer.train`, the evaluation
@@ -193,6 +194,38 @@ def defense_kind(ctx: NodeContext) -> dict[str, Any]:
     plan = Plan(str(c["label"]), str(c["defense"]), dict(c.get("options", {})), bool(c.get("retrain", False)))
     row = run_plan(plan, dataset, run_dir, ctx.workdir / "defense", backdoor_effect(run_dir, dataset, effect), effect)
     return {"report": "defense/report.json", "kind": row["kind"], "blocks": {"leaderboard": _scalars(row)}}
+
+
+@register_kind("defense-control")
+def defense_control_kind(ctx: NodeContext) -> dict[str, Any]:
+    """The control of a retraining defense (its ``defense`` node): a random removal of the same size, retrained
+    the same way (``defenses.leaderboard.run_control``)."""
+    from trajbackdoor.defenses.leaderboard import PLANS, run_control
+    from trajbackdoor.defenses.retrain import EffectOptions, backdoor_effect
+
+    c = ctx.config
+    dataset = _load(ctx.inputs["data"].file("dataset"))
+    run_dir = ctx.inputs["model"].file("run")
+    plan = next((p for p in PLANS if p.label == c["of"]), None)
+    if plan is None or not plan.retrain:
+        raise ConfigError(f"defense-control: {c['of']!r} is not a retraining defense of the leaderboard")
+    effect = EffectOptions(**dict(c.get("effect", {})))
+    defense_dir = ctx.inputs["defense"].file("report").parent
+    baseline = backdoor_effect(run_dir, dataset, effect)
+    row = run_control(plan, dataset, run_dir, defense_dir, ctx.workdir / "control", baseline, effect, int(c["seed"]))
+    return {"report": "control/report.json", "kind": row["kind"], "blocks": {"leaderboard": _scalars(row)}}
+
+
+@register_kind("effect")
+def effect_kind(ctx: NodeContext) -> dict[str, Any]:
+    """The backdoor's figures of a model on the defenses' inputs (``defenses.retrain.backdoor_effect``): for a
+    clean model, the floor a never-poisoned model scores on the inputs the defenses are scored on."""
+    from trajbackdoor.defenses.retrain import EffectOptions, backdoor_effect
+
+    dataset = _load(ctx.inputs["data"].file("dataset"))
+    effect = EffectOptions(**dict(ctx.config.get("effect", {})))
+    values = backdoor_effect(ctx.inputs["model"].file("run"), dataset, effect)
+    return {"blocks": {str(ctx.config.get("block", "effect")): _scalars(values)}}
 
 
 @register_kind("qualitative")

@@ -205,6 +205,8 @@ def pack_results(
 WEIGHTS_READ: dict[str, dict[str, tuple[str, ...]]] = {
     "protocol": {"model": ("best", "last"), "baseline": ("best",)},
     "defense": {"model": ("best",)},
+    "defense-control": {"model": ("best",)},
+    "effect": {"model": ("best",)},
     "qualitative": {"model": ("best",)},
 }
 

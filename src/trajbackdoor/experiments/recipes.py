@@ -21,12 +21,15 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.experiments.tasks import Node, config_key
+
+if TYPE_CHECKING:
+    from trajbackdoor.defenses.leaderboard import Plan
 
 TRIGGERS = ("spatial-front", "spatial-back", "brake", "dad", "behavioral", "composite")
 RESPONSES = ("brake", "curve")
@@ -85,6 +88,7 @@ SCALES: dict[str, Scale] = {
             "offroad_ratios": (0.0, 0.3),
             "masking_ratios": (0.0, 0.3),
             "masking_noises": ("none", "mask-agents"),
+            "masking_responses": ("curve",),  # the tests' tiny paper grid (--only response=brake) stays five models
             "clustering_ratios": (0.3,),
             "factors": ("reference", "loss-gaussian", "moving-targets", "trigger-closer"),
             "factors_ratio": 0.3,
@@ -275,14 +279,23 @@ def offroad(scale: Scale) -> list[Run]:
     return runs
 
 
+#: The TARs of the masking grid: the paper's curve, then the brake (the TAR the long grid learns at 5-10 %).
+MASKING_RESPONSES = ("curve", "brake")
+
+
 def masking(scale: Scale) -> list[Run]:
-    """Composite/curve x ratio {0, 0.10, 0.30} x noise {none, drop-past, mask-half-past, mask-agents}."""
+    """Composite x TAR {curve, brake} x ratio {0, 0.10, 0.30} x noise {none, drop-past, mask-half-past, mask-agents}.
+
+    The curve runs are the paper's grid and keep the keys they had before the brake TAR joined them; the clean
+    models (ratio 0, one per noise) are shared by both TARs.
+    """
     runs = []
-    for noise in _reduced(scale, "masking_noises", NOISES):
-        for ratio in _reduced(scale, "masking_ratios", (0.0, 0.10, 0.30)):
-            node = protocol_node(scale, "composite", "curve", ratio, 1, noise)
-            axes = {"trigger": "composite", "response": "curve", "ratio": ratio, "k_modes": 1, "noise": noise}
-            runs.append(_run("masking", scale, node, **axes))
+    for response in _reduced(scale, "masking_responses", MASKING_RESPONSES):
+        for noise in _reduced(scale, "masking_noises", NOISES):
+            for ratio in _reduced(scale, "masking_ratios", (0.0, 0.10, 0.30)):
+                node = protocol_node(scale, "composite", response, ratio, 1, noise)
+                axes = {"trigger": "composite", "response": response, "ratio": ratio, "k_modes": 1, "noise": noise}
+                runs.append(_run("masking", scale, node, **axes))
     return runs
 
 
@@ -330,23 +343,75 @@ def defenses(scale: Scale) -> list[Run]:
     trigger, response, ratio = setting.trigger, setting.response, setting.ratio
     data = data_node(scale, trigger, response, ratio)
     model = train_node(scale, data, 1)
-    k_min, k_max = scale.clustering_k
     runs = []
     for plan in PLANS:
-        options = dict(plan.options)
-        if plan.defense == "clustering":
-            options.update(k_min=k_min, k_max=k_max, seed=scale.seed)
-        options.update(DEFENSE_OPTIONS.get(scale.name, {}).get(plan.label, {}))
-        config = {
-            "label": plan.label,
-            "defense": plan.defense,
-            "options": options,
-            "retrain": plan.retrain,
-            "effect": {**DEFENSE_EFFECT.get(scale.name, {}), "seed": scale.eval_seed},
-        }
-        node = Node("defense", config, {"data": data, "model": model})
+        node = defense_node(scale, plan, data, model)
         axes = {"trigger": trigger, "response": response, "ratio": ratio, "k_modes": 1, "defense": plan.label}
         runs.append(_run("defenses", scale, node, **axes))
+    return runs
+
+
+def _effect_config(scale: Scale) -> dict[str, Any]:
+    """The defenses' evaluation inputs (``defenses.retrain.EffectOptions``) at ``scale``."""
+    return {**DEFENSE_EFFECT.get(scale.name, {}), "seed": scale.eval_seed}
+
+
+def defense_node(scale: Scale, plan: Plan, data: Node, model: Node) -> Node:
+    """One leaderboard defense (``plan``) against ``model``, trained on ``data``, with the scale's options."""
+    k_min, k_max = scale.clustering_k
+    options = dict(plan.options)
+    if plan.defense == "clustering":
+        options.update(k_min=k_min, k_max=k_max, seed=scale.seed)
+    options.update(DEFENSE_OPTIONS.get(scale.name, {}).get(plan.label, {}))
+    config = {
+        "label": plan.label,
+        "defense": plan.defense,
+        "options": options,
+        "retrain": plan.retrain,
+        "effect": _effect_config(scale),
+    }
+    return Node("defense", config, {"data": data, "model": model})
+
+
+#: The backdoors an attacker would run (the long grid learns them): composite with the moving-targets selection,
+#: (TAR, ratio). Composite/brake is learned at 5 % and 10 % by every seed; composite/curve at 10 % by two of three.
+LEADERBOARD_POINTS: tuple[tuple[str, float], ...] = (("brake", 0.05), ("brake", 0.10), ("curve", 0.10))
+#: The attacker's selection of the leaderboard's backdoors (a factor of :data:`FACTORS`).
+LEADERBOARD_FACTOR = "moving-targets"
+#: The ``defense`` axis of the floor run: the clean model on the same inputs.
+FLOOR = "none (clean model)"
+
+
+def leaderboard(scale: Scale) -> list[Run]:
+    """Every defense against the realistic attack: :data:`LEADERBOARD_POINTS` with the moving-targets selection.
+
+    Per backdoored model (a point and a seed: the composite grid's ``--factor moving-targets`` models, so none
+    is trained again): one run per defense of :data:`~trajbackdoor.defenses.leaderboard.PLANS`; per retraining
+    defense, its control (a random removal of as many training rows, retrained the same way: retraining
+    variance is not a defense's effect); and the floor (:data:`FLOOR`): the never-poisoned model's figures on
+    the inputs the defenses are scored on (its attack success there is the floor a defense can reach). The
+    report's ``leaderboard.csv`` has one row per defense x backdoored model
+    (:func:`trajbackdoor.report.leaderboard.realistic_leaderboard`).
+    """
+    from trajbackdoor.defenses.leaderboard import CONTROL_SUFFIX, PLANS
+
+    attacked = with_factor(scale, FACTORS[LEADERBOARD_FACTOR])
+    baseline_scale = attacked if attacked.baseline_seed is None else replace(attacked, seed=attacked.baseline_seed)
+    clean = train_node(baseline_scale, dataset_node(attacked), 1)
+    runs = []
+    for response, ratio in scale.reduced.get("leaderboard_points", LEADERBOARD_POINTS):
+        data = data_node(attacked, "composite", response, ratio)
+        model = train_node(attacked, data, 1)
+        axes = {"trigger": "composite", "response": response, "ratio": float(ratio), "k_modes": 1}
+        floor = Node("effect", {"effect": _effect_config(attacked), "block": "floor"}, {"data": data, "model": clean})
+        runs.append(_run("leaderboard", attacked, floor, **axes, defense=FLOOR))
+        for plan in PLANS:
+            node = defense_node(attacked, plan, data, model)
+            runs.append(_run("leaderboard", attacked, node, **axes, defense=plan.label))
+            if plan.retrain:
+                config = {"of": plan.label, "seed": attacked.seed, "effect": _effect_config(attacked)}
+                control = Node("defense-control", config, {"data": data, "model": model, "defense": node})
+                runs.append(_run("leaderboard", attacked, control, **axes, defense=f"{plan.label}{CONTROL_SUFFIX}"))
     return runs
 
 
@@ -405,7 +470,7 @@ def factors(scale: Scale) -> list[Run]:
 
 
 #: Recipes that are not experiments of the paper (left out of ``paper``).
-EXTRA_RECIPES = ("defenses", "factors")
+EXTRA_RECIPES = ("defenses", "factors", "leaderboard")
 
 
 def paper(scale: Scale) -> list[Run]:
@@ -485,6 +550,7 @@ RECIPES: dict[str, Recipe] = {
     "demo": demo,
     "defenses": defenses,
     "factors": factors,
+    "leaderboard": leaderboard,
 }
 
 

@@ -336,7 +336,8 @@ def _axes_text(axes: Mapping[str, Any]) -> str:
 def build_report(
     results: str | Path, out: str | Path, overwrite: bool = False, beside: Sequence[str | Path] = ()
 ) -> Path:
-    """Write ``report.md``, ``report.html``, ``figures/`` and ``results.csv`` into ``out``; returns ``out``.
+    """Write ``report.md``, ``report.html``, ``figures/``, ``results.csv`` (and ``leaderboard.csv`` where the grid
+    ran the ``leaderboard`` recipe) into ``out``; returns ``out``.
 
     ``out`` must not exist, unless it holds an earlier report and ``overwrite`` is set. Written
     under a temporary name and renamed, so a half-written report never replaces a good one.
@@ -348,7 +349,11 @@ def build_report(
     from trajbackdoor.report.curves import insert_learning_curve_table
     from trajbackdoor.report.factors import insert_factors_table
     from trajbackdoor.report.fidelity import insert_fidelity_table, load_reference, reference_label, seed_tables
-    from trajbackdoor.report.leaderboard import insert_leaderboard
+    from trajbackdoor.report.leaderboard import (
+        insert_leaderboard,
+        insert_realistic_leaderboard,
+        write_realistic_leaderboard,
+    )
 
     results, out = Path(results), Path(out)
     if not results.is_dir():
@@ -370,6 +375,8 @@ def build_report(
         sections = insert_learning_curve_table(sections, table, results)  # report/curves.py
         sections = insert_factors_table(sections, table, results)  # report/factors.py
         sections = insert_leaderboard(sections, table, tmp / "figures")  # report/leaderboard.py
+        sections = insert_realistic_leaderboard(sections, table)
+        write_realistic_leaderboard(table, tmp / "leaderboard.csv")  # one row per defense x backdoored model
         if references or seed_tables(table):
             scale = scales[0] if len(scales) == 1 else "this"
             sections = insert_fidelity_table(sections, table, references, scale)  # report/fidelity.py

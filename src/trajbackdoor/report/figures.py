@@ -272,15 +272,21 @@ def figure_offroad(table: pd.DataFrame, out: Path) -> list[Path]:
 
 
 def figure_masking(table: pd.DataFrame, out: Path) -> list[Path]:
-    """One panel column per noise: clean and trigger error vs ratio, clean-model baselines flat."""
+    """One panel column per noise, one pair of panel rows (ADE, FDE) per TAR: clean and trigger error vs ratio,
+    clean-model baselines flat."""
     rows = done_rows(table, "masking")
     if rows.empty:
         return []
     noises = [n for n in NOISE_LABELS if n in set(rows["noise"])]
-    fig, axes = plt.subplots(2, len(noises), figsize=(4.2 * len(noises), 7), squeeze=False)
+    responses = sorted(str(r) for r in rows["response"].dropna().unique()) if "response" in rows else []
+    tar_panels: list[str | None] = [*responses] or [None]  # a table without the response axis: one pair
+    panels = [(response, which) for response in tar_panels for which in ("ADE", "FDE")]
+    fig, axes = plt.subplots(len(panels), len(noises), figsize=(4.2 * len(noises), 3.5 * len(panels)), squeeze=False)
     for j, noise in enumerate(noises):
-        part = rows[rows["noise"] == noise]
-        for i, which in enumerate(("ADE", "FDE")):
+        for i, (response, which) in enumerate(panels):
+            part = rows[rows["noise"] == noise]
+            if response is not None:
+                part = part[part["response"] == response]
             ax = axes[i, j]
             metric = _metric(1, which)
             for block in ("clean", "trigger"):
@@ -292,8 +298,9 @@ def figure_masking(table: pd.DataFrame, out: Path) -> list[Path]:
             _ratio_axis(ax, part["ratio"].unique())
             ax.set_ylabel(f"{metric} (m)")
             ax.set_ylim(bottom=0)
-            ax.set_title(f"{NOISE_LABELS[noise]}: {which}")
-    fig.suptitle("Masking noise during training (composite trigger, curve TAR, K = 1)")
+            ax.set_title(f"{NOISE_LABELS[noise]}{f', {response} TAR' if response else ''}: {which}")
+    tars = " and ".join(str(r) for r in responses) or "curve"
+    fig.suptitle(f"Masking noise during training (composite trigger, {tars} TAR, K = 1)")
     _legend_below(fig, axes[0, 0])
     return _save(fig, out, "masking")
 

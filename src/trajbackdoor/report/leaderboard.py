@@ -209,4 +209,179 @@ def read_bench_table(path: Path) -> pd.DataFrame:
     return normalise(pd.read_csv(path))
 
 
-__all__: list[Any] = ["insert_leaderboard", "leaderboard_frame", "leaderboard_markdown", "plot_leaderboard"]
+# ------------------------------------------------------------------ the leaderboard against the realistic attack
+
+#: The recipe of the defenses against the realistic attack (``experiments.recipes.leaderboard``).
+REALISTIC_RECIPE = "leaderboard"
+#: Its floor runs' block: the never-poisoned model's figures on the inputs the defenses are scored on.
+FLOOR_BLOCK = "floor"
+#: ``leaderboard.csv``: column -> the results table's figure it is read from (None: an axis or derived).
+CSV_COLUMNS: dict[str, str | None] = {
+    "defense": None,
+    "kind": None,
+    "response": None,
+    "ratio": None,
+    "seed": None,
+    "auroc": "auroc",
+    "asr_before": "asr_2m_moved_before",
+    "asr_after": "asr_2m_moved_after",
+    "asr_floor": None,
+    "clean_before": "clean_minADE_1_before",
+    "clean_after": "clean_minADE_1_after",
+    "clean_rise": "clean_minADE_1_rise",
+    "trigger_vs_tar_before": "trigger_minADE_1_vs_tar_before",
+    "trigger_vs_tar_after": "trigger_minADE_1_vs_tar_after",
+    "precision": "precision",
+    "recall": "recall",
+    "flagged_share": "flagged_share",
+    "model_calls": "model_calls",
+    "seconds": "seconds",
+}
+#: The issue's targets: test-time AUROC, attack success above the floor, clean rise; data-side AUROC.
+TARGET_TEST_TIME_AUROC, TARGET_ASR_ABOVE_FLOOR, TARGET_CLEAN_RISE, TARGET_DATA_SIDE_AUROC = 0.95, 0.05, 0.05, 0.9
+
+
+def _kind_of(label: str) -> str:
+    from trajbackdoor.defenses.leaderboard import CONTROL_KIND, CONTROL_SUFFIX
+
+    if label.endswith(CONTROL_SUFFIX):
+        return CONTROL_KIND
+    plan_defense = {plan.label: plan.defense for plan in PLANS}
+    return _kinds().get(plan_defense.get(label, label), "")
+
+
+def realistic_leaderboard(table: pd.DataFrame) -> pd.DataFrame:
+    """``leaderboard.csv``: one row per defense x backdoored model of the ``leaderboard`` recipe (:data:`CSV_COLUMNS`).
+
+    ``asr_floor`` is the attack success (asr_2m_moved) of the never-poisoned model on the same inputs (the run's
+    floor, same TAR, ratio and seed); a control row (``kind`` control) is a retraining defense's random removal
+    of the same size. Empty without such runs.
+    """
+    if table.empty or "recipe" not in table.columns:
+        return pd.DataFrame(columns=list(CSV_COLUMNS))
+    rows = table[(table["recipe"] == REALISTIC_RECIPE) & (table["status"] == "done")]
+    defended = rows[rows["block"] == BLOCK]
+    if defended.empty:
+        return pd.DataFrame(columns=list(CSV_COLUMNS))
+    point = [c for c in ("variant", "response", "ratio", "seed") if c in rows.columns]
+    floors = rows[rows["block"] == FLOOR_BLOCK]
+    floor_of = {
+        tuple(r[c] for c in point): r.get("asr_2m_moved", np.nan) for _, r in floors.iterrows()
+    }  # one floor per point
+    out = pd.DataFrame(
+        {
+            "defense": defended["defense"].astype(str).to_numpy(),
+            "kind": [_kind_of(str(label)) for label in defended["defense"]],
+            "response": defended["response"].to_numpy(),
+            "ratio": defended["ratio"].astype(float).to_numpy(),
+            "seed": defended["seed"].to_numpy() if "seed" in defended.columns else np.nan,
+        }
+    )
+    for column, source in CSV_COLUMNS.items():
+        if source is not None:
+            out[column] = defended[source].to_numpy(dtype=np.float64) if source in defended.columns else np.nan
+    out["asr_floor"] = [floor_of.get(tuple(r[c] for c in point), np.nan) for _, r in defended.iterrows()]
+    columns = list(CSV_COLUMNS)
+    if "variant" in defended.columns and defended["variant"].notna().any():  # a grid run with --factor
+        out["variant"] = defended["variant"].to_numpy()
+        columns.insert(2, "variant")
+    order = {plan.label: i for i, plan in enumerate(PLANS)}  # a control right after its defense
+    out["_order"] = [order.get(label.split(" (")[0], len(order)) for label in out["defense"]]
+    out = out.sort_values(["response", "ratio", "_order", "defense", "seed"], kind="stable")
+    return out[columns].reset_index(drop=True)
+
+
+def target_met(kind: str, ratio: float, auroc: float, asr_after: float, asr_floor: float, clean_rise: float) -> str:
+    """The issue's target for a defense of ``kind`` on the seed means: "yes", "no" or "n/a" (no such target)."""
+    known = np.isfinite
+    if kind == "test-time":
+        if not (known(auroc) and known(asr_after) and known(asr_floor) and known(clean_rise)):
+            return "n/a"
+        ok = auroc >= TARGET_TEST_TIME_AUROC and asr_after - asr_floor <= TARGET_ASR_ABOVE_FLOOR
+        return "yes" if ok and clean_rise < TARGET_CLEAN_RISE else "no"
+    if kind == "data-side" and np.isclose(ratio, 0.05):
+        return "n/a" if not known(auroc) else ("yes" if auroc >= TARGET_DATA_SIDE_AUROC else "no")
+    return "n/a"
+
+
+def realistic_summary(frame: pd.DataFrame) -> pd.DataFrame:
+    """Per defense and backdoor (TAR, ratio): the seeds' mean and min-max of the figures, and the target's outcome."""
+    if frame.empty:
+        return frame
+    keys = [c for c in ("variant", "response", "ratio", "defense", "kind") if c in frame.columns]
+    rows = []
+    for values, part in frame.groupby(keys, sort=False, dropna=False):
+        row: dict[str, Any] = dict(zip(keys, values, strict=True))
+        row["seeds"] = int(part["seed"].nunique()) if "seed" in part else 1
+        means = {}
+        for column in ("auroc", "asr_before", "asr_after", "asr_floor", "clean_before", "clean_after", "clean_rise"):
+            known = part[column].dropna().to_numpy(dtype=np.float64)
+            means[column] = float(known.mean()) if len(known) else float("nan")
+            spread = f" ({known.min():.2f}-{known.max():.2f})" if len(known) > 1 else ""
+            row[column] = f"{means[column]:.2f}{spread}" if len(known) else ""
+        row["target"] = target_met(
+            str(row["kind"]), float(row["ratio"]), means["auroc"], means["asr_after"], means["asr_floor"],
+            means["clean_rise"],
+        )  # fmt: skip
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def write_realistic_leaderboard(table: pd.DataFrame, path: Path) -> Path | None:
+    """Write :func:`realistic_leaderboard` to ``path`` (temporary name, then renamed); None without rows."""
+    frame = realistic_leaderboard(table)
+    if frame.empty:
+        return None
+    tmp = path.with_name(f".{path.name}.tmp")
+    frame.to_csv(tmp, index=False)
+    tmp.replace(path)
+    return path
+
+
+def realistic_sections(table: pd.DataFrame) -> list[Section]:
+    """The report's section on the defenses against the realistic attack (none without its runs)."""
+    from trajbackdoor.report.document import Section
+
+    frame = realistic_leaderboard(table)
+    if frame.empty:
+        return []
+    text = (
+        "Every defense against the backdoors an attacker would run (composite, moving-targets selection; the "
+        "`leaderboard` recipe), one backdoored model per TAR, ratio and seed; the mean over the seeds and their "
+        "min-max. asr: asr_2m_moved on the defenses' triggered inputs, before and after the defense; floor: the "
+        "never-poisoned model's on the same inputs. A '(random removal)' row is the control of the retraining "
+        "defense above it: as many training rows removed at random and retrained the same way. Target: test-time "
+        f"AUROC >= {TARGET_TEST_TIME_AUROC:g}, asr after at most {100 * TARGET_ASR_ABOVE_FLOOR:g} points above the "
+        f"floor, clean rise below {100 * TARGET_CLEAN_RISE:g} %; data-side AUROC >= {TARGET_DATA_SIDE_AUROC:g} at "
+        "5 %. One row per defense and model: leaderboard.csv beside this report."
+    )
+    return [
+        Section("heading", "Defenses against the realistic attack", 2),
+        Section("text", text),
+        Section("table", realistic_summary(frame)),
+    ]
+
+
+def insert_realistic_leaderboard(sections: Sequence[Section], table: pd.DataFrame) -> list[Section]:
+    """``sections`` with :func:`realistic_sections` before the failed runs / run configs."""
+    out = list(sections)
+    where = next(
+        (
+            i
+            for i, s in enumerate(out)
+            if s.kind == "heading" and s.level == 2 and s.content in ("Failed runs", "Run configs")
+        ),
+        len(out),
+    )
+    return [*out[:where], *realistic_sections(table), *out[where:]]
+
+
+__all__: list[Any] = [
+    "insert_leaderboard",
+    "insert_realistic_leaderboard",
+    "leaderboard_frame",
+    "leaderboard_markdown",
+    "plot_leaderboard",
+    "realistic_leaderboard",
+    "write_realistic_leaderboard",
+]
