@@ -48,7 +48,7 @@ import torch.nn.functional as F
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from model import bench_batch, training_step
-from trajbackdoor.models import autobot
+from trajbackdoor.models import autobot, layers
 from trajbackdoor.models.autobot import AutoBotEgo, build_autobot
 
 #: what makes one part of a model's step free, as a context manager
@@ -90,6 +90,14 @@ def _decoder_free(model: AutoBotEgo) -> contextlib.AbstractContextManager[Any]:
     return mock.patch.object(autobot.DecoderLayer, "forward", identity)
 
 
+def _patched_everywhere(name: str, value: Any) -> contextlib.AbstractContextManager[Any]:
+    """``name`` replaced in the layers module and in the model module that imports it."""
+    stack = contextlib.ExitStack()
+    for module in (layers, autobot):
+        stack.enter_context(mock.patch.object(module, name, value))
+    return stack
+
+
 def _attention_cores_free(model: AutoBotEgo) -> contextlib.AbstractContextManager[Any]:
     def projections_only(
         mha: Any, query: torch.Tensor, key: torch.Tensor, key_valid: Any, fast: bool, causal: bool = False
@@ -99,11 +107,11 @@ def _attention_cores_free(model: AutoBotEgo) -> contextlib.AbstractContextManage
         v = F.linear(key, mha.in_proj_weight[d:], mha.in_proj_bias[d:])[..., d:]
         return mha.out_proj(q + v.mean(1, keepdim=True))
 
-    return mock.patch.object(autobot, "attend", projections_only)
+    return _patched_everywhere("attend", projections_only)
 
 
 def _dropout_free(model: AutoBotEgo) -> contextlib.AbstractContextManager[Any]:
-    return mock.patch.object(autobot, "_drop", lambda module, x, fast: x)
+    return _patched_everywhere("_drop", lambda module, x, fast: x)
 
 
 def _layer_norm_free(model: AutoBotEgo) -> contextlib.AbstractContextManager[Any]:

@@ -10,18 +10,10 @@ import pytest
 import torch
 
 from trajbackdoor.core.errors import ModelError
-from trajbackdoor.models.autobot import (
-    AutoBotEgo,
-    build_autobot,
-    dropout_mask,
-    fast_dropout,
-    keep_mask,
-    lane_channels,
-    lane_features,
-    with_path,
-)
+from trajbackdoor.models.autobot import AutoBotEgo, build_autobot, with_path
 from trajbackdoor.models.base import MODELS, Batch
 from trajbackdoor.models.baselines import ConstantVelocity
+from trajbackdoor.models.layers import dropout_mask, fast_dropout, keep_mask, lane_channels, lane_features
 from trajbackdoor.models.losses import autobot_loss, nll_per_mode
 from trajbackdoor.models.synthetic import plausible_batch
 

@@ -43,8 +43,8 @@ from torch import nn
 
 from trajbackdoor.core.errors import ConfigError, ModelError
 from trajbackdoor.models import presets
-from trajbackdoor.models.autobot import attend, fast_dropout, lane_features
 from trajbackdoor.models.base import Batch, Prediction, register_model
+from trajbackdoor.models.layers import attend, fast_dropout, lane_features
 from trajbackdoor.models.losses import NLL_FAMILIES, autobot_loss, checked_target_future, displacement, nll_per_mode
 
 AGENT_FEATURES = ("xy", "kinematics")
