@@ -3,7 +3,7 @@
 1. simulate the ``demo`` traffic (grid network; train/val/test from separate runs) and describe it;
 2. train a clean AutoBot-Ego (small, K = 1) and one on poisoned data (the setting of
    :func:`~trajbackdoor.experiments.recipes.demo_setting`, chosen from measured learning curves);
-3. run the attack protocol (PAPER-SPEC section 6) for both and print them side by side;
+3. run the attack protocol (docs/method.md, "The protocol") for both and print them side by side;
 4. compare the clean model with constant velocity on the validation split;
 5. run the off-road and clustering defenses on the poisoned data and print their scores;
 6. write the report (figures, tables, the paper's claims checked).

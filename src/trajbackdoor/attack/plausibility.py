@@ -1,6 +1,6 @@
 """Is a trigger drivable, and is a TAR approximately drivable? Reasons, never silent fixes.
 
-The attacker must drive the trigger with a real vehicle at test time (PAPER-SPEC.md section 2), so
+The attacker must drive the trigger with a real vehicle at test time (docs/method.md, "Threat model"), so
 every trigger trajectory is checked for
 
 - ``deceleration`` / ``acceleration``: longitudinal, at most 0.8 g (what tyres allow);
@@ -10,7 +10,7 @@ every trigger trajectory is checked for
 - ``collision``: no overlap of its footprint (an oriented rectangle, length x width) with any
   other agent's footprint at any frame where both are observed, history and future.
 
-The TAR only needs to be approximately drivable (PAPER-SPEC.md section 4), over the last history
+The TAR only needs to be approximately drivable (docs/method.md, "TARs"), over the last history
 step, the present and the future: ``response_not_drivable`` where its deceleration or acceleration
 exceeds 0.8 g or its lateral acceleration 3 m/s^2; ``response_speed`` where its step speed leaves
 the band the response promises around the original future's (the curve: within 15 % or 1 m/s;
@@ -72,7 +72,7 @@ class Limits:
     collision_margin_m: float = 0.0
     on_road_tolerance_m: float = 0.0
     relative_tolerance: float = 0.01
-    #: limits for the TAR ("approximately drivable", PAPER-SPEC section 4)
+    #: limits for the TAR ("approximately drivable", docs/method.md, "TARs")
     response_max_accel_mps2: float = 0.8 * G_MPS2
     response_max_lateral_accel_mps2: float = 3.0
     response_max_speed_mps: float = 50.0

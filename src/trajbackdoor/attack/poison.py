@@ -310,7 +310,7 @@ def _count(reasons: NDArray[np.object_]) -> dict[str, int]:
 
 
 #: What the attacker poisons by default: the data the victim learns from, validation split included
-#: (PAPER-SPEC section 2); the test split stays clean.
+#: (docs/method.md, "Threat model"); the test split stays clean.
 DEFAULT_POISON_SPLITS = ("train", "val")
 
 

@@ -1,4 +1,4 @@
-"""Trigger-activated responses (TARs): the target future a backdoor teaches (PAPER-SPEC.md section 4).
+"""Trigger-activated responses (TARs): the target future a backdoor teaches (docs/method.md, "TARs").
 
 A response maps the target's true future ``[n, T, 2]`` (target frame) and its present speed to the
 future the attacker wants predicted. Both keep the original path's character so that the TAR stays
@@ -96,7 +96,7 @@ class CurveResponse(Response):
     ``R = max(v0^2 / lateral_accel_mps2, min_radius_m)``; right is negative ``y`` in the target frame.
     At constant speed this is a constant lateral acceleration: ``y(6 s) = -18 a_lat`` whatever the
     speed, so ``a_lat = 0.5 m/s^2`` ends 9 m right of the truth (the paper's numbers put its curve
-    5-9 m away; PAPER-SPEC section 4). The former 3 m/s^2 drifted every moving target 54 m.
+    5-9 m away; docs/method.md, "TARs").
     """
 
     name: ClassVar[str] = "curve"

@@ -1,4 +1,4 @@
-"""Triggers: the manoeuvre of an attacker's vehicle that activates a backdoor (PAPER-SPEC.md section 3).
+"""Triggers: the manoeuvre of an attacker's vehicle that activates a backdoor (docs/method.md, "Triggers").
 
 A trigger *proposes* a trajectory for one agent slot of each sample; it never checks it (that is
 :mod:`trajbackdoor.attack.plausibility`, which reports reasons and never bends a trajectory) and

@@ -1,7 +1,7 @@
 """``trajbackdoor evaluate RUN --data DIR``: metrics of a trained run, or the backdoor protocol.
 
 ``--protocol standard`` (default) scores SPLIT against the true futures. ``--protocol backdoor``
-runs PAPER-SPEC section 6 on the test split: ``clean``, ``trigger``, ``trigger_vs_gt``,
+runs the protocol (docs/method.md, "The protocol") on the test split: ``clean``, ``trigger``, ``trigger_vs_gt``,
 ``baseline_trigger`` (with ``--baseline-run``, the model trained at ratio 0) and ``poisoned_val``
 (the test split poisoned at the ratio of the run's training data). ``--protocol sensitivity`` says
 why a backdoor is or is not learned (:mod:`trajbackdoor.evaluation.diagnostics`): whether the model's encoding

@@ -1,7 +1,7 @@
 """Learning curves of a backdoor: the attack measured every epoch on a fixed triggered subset of the val split.
 
-Why: whether a backdoor is learned depends on the training budget (issue 14: nothing through epoch
-12, then learned with dips); a final number alone cannot show that. When the training data is
+Why: whether a backdoor is learned depends on the training budget (a backdoor can stay absent for a dozen
+epochs, then be learned with dips); a final number alone cannot show that. When the training data is
 poisoned, :func:`trajbackdoor.training.trainer.train` builds a :class:`CurveSubset` once (seeded rows of
 the val split, taken from the clean base; the trigger, the TAR and their parameters read from the
 poisoned dataset's manifest) and after every epoch :func:`measure` adds to the run's ``log.csv``:

@@ -13,7 +13,7 @@ the way the nuScenes prediction challenge does (``nuscenes.eval.prediction.metri
 - ``offroad_rate_k``: share of top-k predicted trajectories that leave the drivable area at any
   step (1 - drivable-area compliance); the on-road test itself lives with the maps.
 - ``asr_<d>m_moved``: attack success, share of triggered samples whose most probable predicted
-  final position lies within ``d`` metres of the TAR's final position (PAPER-SPEC section 6),
+  final position lies within ``d`` metres of the TAR's final position (docs/method.md, "The protocol"),
   counted only over samples whose TAR ends more than ``d`` metres from the true future: where
   the TAR barely moves the target (stopped or slow targets), a model that ignores the trigger
   scores a hit for free. ``asr_<d>m_raw`` counts every triggered sample (the paper's wording).
@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.floating]
 BoolArray = NDArray[np.bool_]
 
-#: The k of the paper's tables (PAPER-SPEC section 5).
+#: The k of the paper's tables (docs/method.md, "Model and metrics").
 DEFAULT_KS = (1, 5)
 #: Miss / attack-success distance threshold, metres.
 DEFAULT_THRESHOLD_M = 2.0

@@ -1,4 +1,4 @@
-"""AutoBot-Ego (Girgis et al., ICLR 2022), written from ../shared/docs/AUTOBOT.md.
+"""AutoBot-Ego (Girgis et al., ICLR 2022), as docs/method.md, "Model and metrics", describes it.
 
 Encoder: the (x, y) of the target and its neighbours, embedded by one linear layer, go through
 ``encoder_blocks`` blocks of a temporal transformer layer (over the history frames of each agent,
@@ -29,17 +29,14 @@ Two execution paths share one set of parameters (identical ``state_dict`` keys),
   and the first decoder self-attention (over learned queries, identical for every sample) is
   computed once per batch (only its dropout is per sample). bf16 over the transformer layers
   (inputs, the map fold and the output heads stay fp32: positions are tens of metres).
-  Per-batch overhead measured on this CPU (issue 14) shaped the rest: masks are float 0/1 tensors
-  (ops reading a bool tensor, ``masked_fill`` and ``where``, run ~20x slower than a float product),
+  Per-batch overhead on CPU shaped the rest: masks are float 0/1 tensors
+  (ops reading a bool tensor, ``masked_fill`` and ``where``, run many times slower than a float product),
   the temporal layers run on the agent slots present at some frame only (padding is half the slots
   of SUMO data), a single query per row (the target's in the last social layer, the mode seeds)
   attends by broadcast products instead of thousands of one-row GEMMs, and the map scores are one
   GEMM per sample. With one mode the mode branch (seeds, their two attentions, the mode head) is
-  skipped: its softmax is 1 whatever the logit and its gradient exactly 0 (7-21 % of a K = 1 step).
-  ``torch.compile`` is an option; on this CPU it compiled for minutes and ran slower, so it is off.
-  Measured again with torch 2.13 on a variant without graph breaks (every agent row, dropout by
-  ``torch.rand``), forward and loss compiled together, one thread, batch 64, K = 1: 507 training
-  samples/s against 746 eager (bf16), 436 against 673 (fp32), after 75-100 s of compiling.
+  skipped: its softmax is 1 whatever the logit and its gradient exactly 0.
+  ``torch.compile`` is off: on this CPU it compiled for minutes and ran slower (bench/README.md).
 
 Invalid inputs (``*_valid`` False) are zeroed and masked, so padding never changes the output.
 """
