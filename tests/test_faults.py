@@ -70,3 +70,42 @@ def test_overlay_whose_base_is_itself_is_one_line(sumo: Dataset, tmp_path: Path)
     _set_base(overlay, overlay)
     with pytest.raises(DataError, match="loop of overlays"):
         load_dataset(overlay)
+
+
+# ------------------------------------------------------------------------------ parameter ranges
+
+
+def test_every_default_lies_in_its_range_and_the_ranges_refuse_outside() -> None:
+    from dataclasses import MISSING, fields
+
+    from trajbackdoor.attack.ranges import RANGES
+    from trajbackdoor.attack.responses import RESPONSES, make_response
+    from trajbackdoor.attack.triggers import TRIGGERS, make_trigger
+    from trajbackdoor.core.errors import ConfigError
+
+    for kind, registry in (("trigger", TRIGGERS), ("response", RESPONSES)):
+        for name, cls in registry.items():
+            for f in fields(cls):
+                if f.default is MISSING or isinstance(f.default, bool) or not isinstance(f.default, int | float):
+                    continue
+                low, high = RANGES[kind][f.name]  # every numeric parameter has a range
+                assert low <= f.default <= high, (kind, name, f.name)
+    with pytest.raises(ConfigError, match=r"'distance_m' = 1000000000.0 is outside its range \[0.5, 60\]"):
+        make_trigger("spatial-front", {"distance_m": 1e9})
+    with pytest.raises(ConfigError, match="'lateral_accel_mps2'"):
+        make_response("curve", {"lateral_accel_mps2": 50.0})
+    assert make_trigger("spatial-front", {"distance_m": 12.0}).params()["distance_m"] == 12.0  # a recipe's value
+
+
+# ------------------------------------------------------------------------------ report.md
+
+
+def test_report_markdown_shows_raw_html_from_results_as_text() -> None:
+    from trajbackdoor.report.document import Section, render_markdown
+
+    frame = pd.DataFrame({"error": ['<script>alert("x")</script>', "ratio < 5 % & ok"], "<b>axis": [1.0, 2.5]})
+    text = render_markdown(
+        [Section("text", "failed: <img src=x onerror=alert(1)>"), Section("table", frame, caption="<i>c</i>")], "f"
+    )
+    assert "<script" not in text and "<img" not in text and "<b>" not in text and "<i>" not in text
+    assert "&lt;script>" in text and "ratio < 5 % & ok" in text  # text that is no tag is unchanged

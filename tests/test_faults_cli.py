@@ -7,6 +7,7 @@ that no process it started is left). The fault matrix is docs/fault-matrix.md.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -14,6 +15,8 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+import pytest
 
 from attack_data import tiny_sumo
 from trajbackdoor.core.lock import LOCK_FILE
@@ -162,3 +165,141 @@ def test_sigterm_during_train_exits_143_and_leaves_a_resumable_run(tmp_path: Pat
     assert "terminated" in stderr and "Traceback" not in stderr
     resumed = _run(["train", "--resume", "--out", str(run), "--epochs", str(_epochs_done(run) + 1), "--no-progress"])
     assert resumed.returncode == 0, resumed.stderr
+
+
+# ------------------------------------------------------------------------------ one line and status 2
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A one-epoch run of the tiny SUMO data, trained once for the module (copy it before changing it)."""
+    run = tmp_path_factory.mktemp("faults") / "run"
+    args = ["train", "--data", str(tiny_sumo()), "--out", str(run), "--modes", "1", "--epochs", "1"]
+    result = _run([*args, "--limit-train", "16", "--limit-val", "8", "--learning-curve-samples", "0", "--no-progress"])
+    assert result.returncode == 0, result.stderr
+    return run
+
+
+def _copy(run: Path, to: Path) -> Path:
+    shutil.copytree(run, to)
+    return to
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    """Every file's bytes but the lock file's (which holds the PID of the last process that locked the run)."""
+    files = sorted(p for p in folder.rglob("*") if p.is_file() and p.name != LOCK_FILE)
+    return {str(p.relative_to(folder)): p.read_bytes() for p in files}
+
+
+@pytest.mark.parametrize(
+    ("options", "named"),
+    [
+        (["--devices", "abc"], "'abc'"),
+        (["--devices", "0"], "--devices 0"),
+        (["--accelerator", "tpu"], "'tpu'"),
+        (["--epochs", "0"], "epochs"),
+    ],
+    ids=["devices-abc", "devices-0", "accelerator-tpu", "epochs-0"],
+)
+def test_bad_train_options_are_one_line_and_make_no_run_folder(options: list[str], named: str, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    line = _one_line_error(_run(["train", "--data", str(tiny_sumo()), "--out", str(run), "--modes", "1", *options]))
+    assert named in line
+    assert not run.exists() and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("command", ["train", "experiment"])
+def test_out_under_a_file_is_one_line(command: str, tmp_path: Path) -> None:
+    (tmp_path / "afile").write_text("x")
+    out = tmp_path / "afile" / "sub"
+    if command == "train":
+        args = ["train", "--data", str(tiny_sumo()), "--out", str(out), "--modes", "1", "--epochs", "1"]
+    else:
+        args = ["experiment", "run", "demo", "--scale", "tiny", "--out", str(out), "--executor", "inprocess"]
+    line = _one_line_error(_run(args))
+    assert "is a file" in line or "Not a directory" in line
+    assert (tmp_path / "afile").read_text() == "x"
+
+
+def test_resume_from_a_truncated_checkpoint_is_one_line(trained_run: Path, tmp_path: Path) -> None:
+    run = _copy(trained_run, tmp_path / "run")
+    last = run / "checkpoints" / "last.ckpt"
+    last.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
+    before = _files(run)
+    line = _one_line_error(_run(["train", "--resume", "--out", str(run), "--epochs", "2"]))
+    assert str(last) in line and "truncated or corrupt" in line
+    assert _files(run) == before  # nothing written
+
+
+def test_resume_with_a_garbage_log_is_one_line(trained_run: Path, tmp_path: Path) -> None:
+    run = _copy(trained_run, tmp_path / "run")
+    (run / "log.csv").write_bytes(b"\x00\xff garbage\n\x01,2,3\n")
+    before = _files(run)
+    line = _one_line_error(_run(["train", "--resume", "--out", str(run), "--epochs", "2"]))
+    assert "log.csv" in line and "not a training log" in line
+    assert _files(run) == before
+
+
+def test_a_refused_checkpoint_gives_our_line_not_torchs_advice(trained_run: Path, tmp_path: Path) -> None:
+    """A checkpoint holding a Python object other than tensors (it could run code when unpickled)."""
+    import torch
+
+    run = _copy(trained_run, tmp_path / "run")
+    torch.save({"state": subprocess.CompletedProcess(["x"], 0)}, run / "checkpoints" / "last.ckpt")
+    result = _run(["train", "--resume", "--out", str(run), "--epochs", "2"])
+    line = _one_line_error(result)
+    assert "refused" in line and "CompletedProcess" in line
+    assert "weights_only=False" not in result.stderr
+
+
+def test_plot_learning_curve_on_a_garbage_log_is_one_line(trained_run: Path, tmp_path: Path) -> None:
+    run = _copy(trained_run, tmp_path / "run")
+    (run / "log.csv").write_bytes(b"epoch,lc_trigger_minADE_1\n\xff\xfe\x00garbage\n")
+    line = _one_line_error(_run(["plot", "learning-curve", str(run), "--out", str(tmp_path / "curve.png")]))
+    assert "log.csv: not a training log" in line
+    assert not (tmp_path / "curve.png").exists()
+
+
+def _results_with_record(tmp_path: Path, text: str) -> Path:
+    results = tmp_path / "results"
+    (results / "demo" / "abc123").mkdir(parents=True)
+    (results / "demo" / "abc123" / "result.json").write_text(text)
+    return results
+
+
+@pytest.mark.parametrize(
+    "text", ['{"recipe": "demo", "run_k', '["a", "list"]', '{"recipe": "demo", "run_key": 3, "axes": {}, "result": {}}']
+)
+def test_report_on_a_corrupt_or_wrongly_typed_result_is_one_line(text: str, tmp_path: Path) -> None:
+    results = _results_with_record(tmp_path, text)
+    line = _one_line_error(_run(["report", str(results), "--out", str(tmp_path / "report")]))
+    assert "result.json" in line
+    assert not (tmp_path / "report").exists()
+
+
+def test_experiment_run_on_a_corrupt_result_is_refused_before_any_work(tmp_path: Path) -> None:
+    results = _results_with_record(tmp_path, "{not json")
+    args = ["experiment", "run", "demo", "--scale", "tiny", "--out", str(results), "--executor", "inprocess"]
+    line = _one_line_error(_run(args))
+    assert "result.json" in line
+    assert not list((results / "_cache").iterdir())  # no node was run
+
+
+def test_poison_parameter_out_of_range_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "poisoned"
+    args = ["poison", str(tiny_sumo()), "--trigger", "spatial-front", "--response", "brake", "--ratio", "0.1"]
+    line = _one_line_error(_run([*args, "--out", str(out), "--trigger-param", "distance_m=1e9"]))
+    assert "'distance_m'" in line and "1000000000" in line and "range" in line
+    line = _one_line_error(_run([*args, "--out", str(out), "--response-param", "braking_time_s=0.01"]))
+    assert "'braking_time_s'" in line
+    assert not out.exists()
+
+
+def test_plot_refuses_to_overwrite_unless_asked(tmp_path: Path) -> None:
+    figure = tmp_path / "scene.png"
+    figure.write_bytes(b"an earlier figure")
+    args = ["plot", "scene", str(tiny_sumo()), "--index", "0", "--out", str(figure)]
+    line = _one_line_error(_run(args))
+    assert "--overwrite" in line and figure.read_bytes() == b"an earlier figure"
+    assert _run([*args, "--overwrite"]).returncode == 0
+    assert figure.read_bytes()[:4] == b"\x89PNG"

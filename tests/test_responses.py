@@ -102,5 +102,5 @@ def test_response_registry_and_bad_names() -> None:
         make_response("swerve")
     with pytest.raises(ConfigError, match="unknown parameter 'radius'"):
         make_response("curve", {"radius": 3.0})
-    with pytest.raises(ConfigError, match="must be a number > 0"):
+    with pytest.raises(ConfigError, match=r"must be a number > 0|outside its range"):
         make_response("curve", {"min_radius_m": 0.0})

@@ -235,7 +235,7 @@ def test_bad_trigger_names_and_parameters() -> None:
         make_trigger("nope")
     with pytest.raises(ConfigError, match="unknown parameter 'distance'"):
         make_trigger("composite", {"distance": 3})
-    with pytest.raises(ConfigError, match="must be > 0"):
+    with pytest.raises(ConfigError, match=r"must be > 0|outside its range"):
         make_trigger("spatial-front", {"distance_m": -1.0})
     with pytest.raises(ConfigError, match="unknown parameter 'mode'"):
         make_trigger("spatial-front", {"mode": "modify"})

@@ -7,6 +7,7 @@ from collections.abc import Mapping
 from dataclasses import MISSING, fields
 from typing import Any
 
+from trajbackdoor.attack.ranges import check_range
 from trajbackdoor.core.errors import AttackError, ConfigError
 
 
@@ -27,6 +28,7 @@ def checked_params(kind: str, name: str, cls: type, params: Mapping[str, Any] | 
     defaults = {f.name: f.default for f in fields(cls) if f.default is not MISSING}
     for key, value in out.items():
         out[key] = _of_default_type(kind, name, key, value, defaults.get(key))
+        check_range(kind, name, key, out[key])
     return out
 
 

@@ -23,6 +23,16 @@ def png_path(out: Path, default_name: str) -> Path:
     return out
 
 
+def figure_free(path: Path, overwrite: bool) -> Path:
+    """Refuse to replace an existing figure unless ``--overwrite`` (like every other command's output)."""
+    from trajbackdoor.core.io import check_parent_folder
+
+    if path.exists() and not path.is_dir() and not overwrite:
+        raise ConfigError(f"{path}: exists; choose another --out, or pass --overwrite to replace it")
+    check_parent_folder(path)
+    return path
+
+
 def predictions_file(source: Path) -> Path:
     """The ``predictions.npz`` named by ``source``: the file, an evaluation folder, or a run with one of them."""
     if source.is_file():
@@ -51,12 +61,14 @@ def register(app: CliApp) -> None:
         dataset_dir: Path = typer.Argument(..., metavar="DIR", help="A dataset directory (clean or poisoned)."),
         index: int = typer.Option(0, "--index", help="Sample index (row of the dataset)."),
         out: Path = typer.Option(..., "--out", help="Output image file (.png), or an existing folder."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing image (else refused)."),
     ) -> None:
         """Drivable area, lanes with direction, agents' history (solid) and future (dashed), target highlighted."""
         from trajbackdoor.data.dataset import load_dataset
         from trajbackdoor.report.scenes import plot_dataset_scene
 
-        path = plot_dataset_scene(load_dataset(dataset_dir), index, png_path(out, f"scene-{index}.png"))
+        target = figure_free(png_path(out, f"scene-{index}.png"), overwrite)
+        path = plot_dataset_scene(load_dataset(dataset_dir), index, target)
         Console().print(f"wrote {path}")
 
     @group.command("predictions")
@@ -74,6 +86,7 @@ def register(app: CliApp) -> None:
         data: Path | None = typer.Option(
             None, "--data", help="Dataset the predictions were made on (default: the one their metrics.json names)."
         ),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing image (else refused)."),
     ) -> None:
         """A scene with the run's predicted modes (purple, with probabilities); on a poisoned sample the trigger
         agent is orange and the clean future green beside the TAR."""
@@ -101,7 +114,7 @@ def register(app: CliApp) -> None:
         if not 0 <= row < len(dataset) or str(dataset.meta["sample_id"].iloc[row]) != str(sample_ids[position]):
             raise DataError(f"{file}: row {row} is sample {sample_ids[position]!r}, not a sample of {dataset.path}")
         path = plot_dataset_scene(
-            dataset, row, png_path(out, f"predictions-{row}.png"), predictions=xy[position],
+            dataset, row, figure_free(png_path(out, f"predictions-{row}.png"), overwrite), predictions=xy[position],
             prediction_probs=probs[position],
         )  # fmt: skip
         console = Console()

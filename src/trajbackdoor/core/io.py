@@ -64,7 +64,18 @@ def check_output_free(path: str | Path) -> Path:
     path = Path(path)
     if path.exists():
         raise DataError(f"{path}: output folder already exists; choose another --out or remove it")
+    check_parent_folder(path)
     return path
+
+
+def check_parent_folder(path: str | Path) -> None:
+    """Refuse an output path under something that is not a folder (``--out afile/sub``): one clear line
+    now rather than a NotADirectoryError from deep inside a writer."""
+    for parent in Path(path).absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise DataError(f"{path}: cannot write there, {parent} is a file, not a folder")
+            return
 
 
 def write_json(path: Path, payload: Mapping[str, Any]) -> None:

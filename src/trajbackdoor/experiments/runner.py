@@ -127,6 +127,8 @@ def _run_grid(
     runs: Sequence[Run], out: Path, executor: Executor, progress: bool, console: Console | None
 ) -> GridSummary:
     cache = out / CACHE_DIR
+    for _ in iter_run_records(out):  # a corrupt run record is refused now, not after hours of work
+        pass
     remove_stale_temporaries(cache)
     summary = GridSummary(out=out, n_runs=len(runs))
     pending = [run for run in runs if not run_finished(out, run)]
@@ -294,8 +296,29 @@ def iter_run_records(out: str | Path) -> Iterable[tuple[str, dict[str, Any]]]:
             for status, name in (("done", "result.json"), ("failed", "error.json")):
                 file = directory / name
                 if file.exists():
-                    yield status, json.loads(file.read_text())
+                    yield status, _read_run_record(file, status)
                     break
+
+
+def _read_run_record(file: Path, status: str) -> dict[str, Any]:
+    """A run record, checked for the fields the table reads: a corrupt or hand-edited one is one line."""
+    try:
+        record = json.loads(file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{file}: unreadable run record ({exc}); remove it to redo the run") from exc
+    if not isinstance(record, dict):
+        raise ConfigError(f"{file}: expected a JSON object, found {type(record).__name__}; remove it to redo the run")
+    expected = {"recipe": str, "run_key": str, "axes": dict, **({"result": dict} if status == "done" else {})}
+    for key, kind in expected.items():
+        if not isinstance(record.get(key), kind):
+            raise ConfigError(
+                f"{file}: field {key!r} is {record.get(key)!r}, expected {'an object' if kind is dict else 'a text'}; "
+                "remove the file to redo the run"
+            )
+    blocks = record.get("result", {}).get("blocks", {})
+    if not isinstance(blocks, dict) or not all(isinstance(values, dict) for values in blocks.values()):
+        raise ConfigError(f"{file}: field 'result.blocks' is not an object of objects; remove the file to redo the run")
+    return record
 
 
 def results_rows(out: str | Path) -> list[dict[str, Any]]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import html
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,27 +59,40 @@ def table_rows(frame: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
     return header, body
 
 
+#: the start of an HTML tag, comment or declaration (``<script``, ``</td``, ``<!--``), not a comparison ("a < b")
+_TAG_START = re.compile(r"<(?=[A-Za-z/!?])")
+
+
+def no_raw_html(text: str) -> str:
+    """``text`` with every HTML tag start written as ``&lt;``: a result file's value (an error message, an
+    axis value) is shown as text in ``report.md``, never run as HTML by a Markdown viewer (the HTML report
+    escapes everything already). Text without tags is unchanged."""
+    return _TAG_START.sub("&lt;", text)
+
+
 def render_markdown(sections: Sequence[Section], figure_dir: str, figure_root: Path | None = None) -> str:
     """Markdown linking each figure as ``figure_dir/<name>`` (its path under ``figure_root`` when given,
-    so that figures in subfolders, one per model, keep their folder)."""
+    so that figures in subfolders, one per model, keep their folder). Raw HTML in any text is shown as
+    text (:func:`no_raw_html`)."""
     lines: list[str] = []
     for section in sections:
         if section.kind == "heading":
-            lines += ["#" * section.level + " " + section.content, ""]
+            lines += ["#" * section.level + " " + no_raw_html(section.content), ""]
         elif section.kind == "text":
-            lines += [section.content, ""]
+            lines += [no_raw_html(section.content), ""]
         elif section.kind == "table":
             header, body = table_rows(section.content)
             if section.caption:
-                lines += [f"*{section.caption}*", ""]
-            lines.append("| " + " | ".join(header) + " |")
+                lines += [f"*{no_raw_html(section.caption)}*", ""]
+            lines.append("| " + " | ".join(no_raw_html(cell) for cell in header) + " |")
             lines.append("|" + "---|" * len(header))
-            lines += ["| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in body]
+            lines += ["| " + " | ".join(no_raw_html(cell).replace("|", "\\|") for cell in row) + " |" for row in body]
             lines.append("")
         elif section.kind == "figure":
             path = Path(section.content)
             name = path.relative_to(figure_root).as_posix() if figure_root is not None else path.name
-            lines += [f"![{section.caption}]({figure_dir}/{name})", "", f"*{section.caption}*", ""]
+            caption = no_raw_html(section.caption)
+            lines += [f"![{caption}]({figure_dir}/{name})", "", f"*{caption}*", ""]
         elif section.kind == "code":
             lines += ["```", section.content, "```", ""]
     return "\n".join(lines)

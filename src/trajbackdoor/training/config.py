@@ -50,7 +50,7 @@ class TrainConfig(BaseModel):
     preset: str = "small"
     modes: int = Field(5, ge=1)
     model_options: dict[str, Any] = Field(default_factory=dict)
-    epochs: int = Field(10, ge=0)
+    epochs: int = Field(10, ge=1)
     batch_size: int = Field(64, ge=1)
     lr: float = Field(7.5e-4, gt=0)
     adam_eps: float = Field(1e-4, gt=0)

@@ -73,6 +73,8 @@ from trajbackdoor.training.config import (
     shapes_of,
 )
 from trajbackdoor.training.inference import predict
+from trajbackdoor.training.log import read_log
+from trajbackdoor.training.safe_load import load_weights_only
 
 # lightning 2.6.6 calls a torch 2.13 tree API that warns on every run; the warning is lightning's, not ours.
 warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
@@ -332,10 +334,7 @@ def _append_log(path: Path, row: Mapping[str, Any]) -> None:
 
 
 def _read_log(path: Path) -> list[dict[str, str]]:
-    if not path.exists():
-        return []
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+    return read_log(path)
 
 
 def _truncate_log(path: Path, first_epoch: int) -> None:
@@ -402,6 +401,7 @@ def _train(config: TrainConfig, resume: bool, callbacks: Sequence[L.Callback], h
     launched = launched_rank()
     if resume:
         config = _resumed_config(run_dir, config)
+        _check_resumable(run_dir)
     elif run_dir.exists() and not launched:  # another device's process joins the run that rank 0 started
         raise ConfigError(f"{run_dir}: run directory already exists; choose another --out, or pass --resume")
     _check_devices(config)
@@ -472,6 +472,19 @@ def _train(config: TrainConfig, resume: bool, callbacks: Sequence[L.Callback], h
             },
         )
     return run_dir
+
+
+def _check_resumable(run_dir: Path) -> None:
+    """Refuse to resume from a truncated or corrupt ``last.ckpt`` or ``log.csv`` before anything is written.
+
+    The checkpoint is opened the way Lightning will (``weights_only=True``, memory-mapped, so not read
+    whole); a file torch refuses gets our one line, not torch's advice to load it with
+    ``weights_only=False`` (which would run whatever code it holds).
+    """
+    read_log(run_dir / LOG_FILE)
+    last = run_dir / LAST_CHECKPOINT
+    if last.exists():
+        load_weights_only(last, "checkpoint", mmap=True)
 
 
 def _check_devices(config: TrainConfig) -> None:
