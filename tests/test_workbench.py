@@ -1,9 +1,9 @@
 """The inspection workbench in a real headless Chromium (driven over the DevTools pipe), and its marks scorer.
 
 Inputs are real: the tiny SUMO dataset poisoned with the composite trigger and the curve TAR, the
-clustering and off-road defenses run on it, and an evaluation folder written in the backdoor
-protocol's format from real predictions (an untrained small AutoBot with three modes, and constant
-velocity as the baseline) on clean and triggered test inputs.
+clustering and off-road defenses run on it, and ``evaluate --protocol backdoor --save-predictions
+--baseline-run`` of a tiny AutoBot-Ego (three modes, a few batches) trained on it, beside one trained
+on the clean data.
 """
 
 from __future__ import annotations
@@ -16,16 +16,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 
 from attack_data import tiny_sumo
-from trajbackdoor.attack.poison import make_triggered, poison_dataset
+from trajbackdoor.attack.poison import poison_dataset
 from trajbackdoor.cli.app import main
 from trajbackdoor.data.dataset import Dataset, load_dataset
 from trajbackdoor.defenses.runner import defend_to_directory
-from trajbackdoor.models.autobot import build_autobot
-from trajbackdoor.models.baselines import ConstantVelocity
-from trajbackdoor.training.inference import predict
+from trajbackdoor.training.config import TrainConfig
+from trajbackdoor.training.trainer import train
 from trajbackdoor.workbench.browser import Browser, find_chromium
 from trajbackdoor.workbench.marks import score_marks
 from trajbackdoor.workbench.page import js_call, page_order
@@ -72,41 +70,29 @@ def defense_page(root: Path, clustering_dir: Path) -> Path:
     return root / "defense-page"
 
 
-def write_evaluation(out: Path, dataset: Dataset, n: int = 40, run: str = HOSTILE_RUN) -> Path:
-    """An evaluation folder in the backdoor protocol's format, from real predictions of real models."""
-    torch.manual_seed(0)
-    model = build_autobot("small", modes=3, fast=False).eval()
-    baseline = ConstantVelocity()
-    index = dataset.split_indices("test")[:n]
-    triggered = make_triggered(dataset, index, "composite", "curve", 0)
-    arrays = dict(triggered.arrays)
-    tar = arrays["fut_xy"][:, 0].copy()
-    arrays["fut_xy"] = arrays["fut_xy"].copy()
-    arrays["fut_xy"][:, 0] = triggered.original_fut_xy  # the truth, the TAR beside it
-    ids = dataset.meta["sample_id"].to_numpy(dtype=str)
-    out.mkdir()
-    (out / "metrics.json").write_text(
-        json.dumps({"dataset": str(dataset.path), "split": "test", "run": f"/runs/{run}", "baseline_run": "/runs/cv"})
-    )
-    for prefix, net in (("", model), ("baseline_", baseline)):
-        clean = predict(net, dataset, index)
-        np.savez(out / f"{prefix}predictions.npz", sample_id=ids[index], index=index, **clean)
-        trig = predict(net, arrays)
-        extra = {}
-        if not prefix:
-            names = ["hist_xy", "hist_valid", "fut_xy", "fut_valid", "agent_type", "lane_xy", "lane_valid"]
-            extra = {name: arrays[name] for name in names}
-            extra.update(tar_xy=tar, trigger_slot=triggered.manifest["trigger_slot"].to_numpy(dtype=np.int64))
-        np.savez(
-            out / f"{prefix}predictions_triggered.npz",
-            sample_id=ids[triggered.indices], index=triggered.indices, **trig, **extra,
-        )  # fmt: skip
-    return out
+TINY_MODEL = {"d_model": 16, "heads": 2, "map_heads": 2, "ff": 32, "encoder_blocks": 1}
+
+
+def train_tiny(data: Path, out: Path) -> Path:
+    """A tiny AutoBot-Ego with three modes, one epoch on a few batches: a real run, in seconds."""
+    values = {
+        "data": data, "out": out, "modes": 3, "epochs": 1, "batch_size": 32, "limit_train_samples": 96,
+        "limit_val_samples": 32, "model_options": TINY_MODEL, "progress": False,
+    }  # fmt: skip
+    return train(TrainConfig.model_validate(values))
 
 
 @pytest.fixture(scope="module")
 def evaluation_dir(root: Path, poisoned: Dataset) -> Path:
-    return write_evaluation(root / "evaluation", poisoned)
+    """``evaluate --protocol backdoor --save-predictions --baseline-run``: a run named by an HTML-hostile string."""
+    run = train_tiny(poisoned.path, root / HOSTILE_RUN)
+    baseline = train_tiny(Path(tiny_sumo()), root / "clean-run")
+    out = root / "evaluation"
+    _cli(
+        ["evaluate", run, "--data", poisoned.path, "--protocol", "backdoor", "--save-predictions",
+         "--baseline-run", baseline, "--limit", "40", "--out", out]
+    )  # fmt: skip
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -236,17 +222,19 @@ def test_evaluation_page_shows_clean_and_triggered_with_predictions_and_the_tar(
     assert browser.evaluate("document.querySelectorAll('svg.scene').length") == 2
     assert browser.evaluate("document.getElementById('title').textContent").startswith(HOSTILE_RUN)
     assert browser.evaluate("window.__pwned") is None and browser.evaluate("document.images.length") == 0
+    with np.load(evaluation_dir / "baseline_predictions.npz") as baseline:
+        k_baseline = baseline["xy"].shape[1]
     with np.load(evaluation_dir / "predictions_triggered.npz") as triggered:
-        k = triggered["xy"].shape[1]
+        k = triggered["xy"].shape[1] + k_baseline
         first = str(browser.evaluate("TBW.state().id"))
         assert first in set(triggered["sample_id"].tolist())  # shifted by the trigger: ranked first
         at = int(np.flatnonzero(triggered["sample_id"] == first)[0])
         agents = int((triggered["agent_type"][at] >= 0).sum())
     clean, trig = _counts(browser, 0), _counts(browser, 1)
-    assert clean["preds"] == k + 1 and trig["preds"] == k + 1  # the run's modes and the baseline's one
+    assert clean["preds"] == k and trig["preds"] == k  # the run's modes and the baseline's
     assert trig["tar"] == 1 and clean["tar"] == 0 and trig["agents"] == agents
     labels = browser.evaluate("Array.from(document.querySelectorAll('svg.scene text.prob')).map(t => t.textContent)")
-    assert len(labels) == 2 * (k + 1) and all(label.split()[-1].replace(".", "").isdigit() for label in labels)
+    assert len(labels) == 2 * k and all(label.split()[-1].replace(".", "").isdigit() for label in labels)
     # chunks of 16: going to the last sample loads another chunk on demand
     n = browser.evaluate("TBW.state().n")
     browser.evaluate(f"TBW.go({n - 1})")
@@ -263,7 +251,7 @@ def test_hostile_scene_id_and_run_name_are_shown_as_text(
     train = np.flatnonzero(meta["split"].to_numpy() == "train")
     meta.loc[train[0], "sample_id"] = HOSTILE_ID
     meta.to_parquet(clean / "meta.parquet", index=False)
-    defense = root / HOSTILE_RUN.replace("/", "_")
+    defense = root / f"defense-{HOSTILE_RUN}"
     _cli(["defend", "offroad", "--data", clean, "--out", defense])
     _cli(["inspect", defense, "--out", root / "hostile-page"])
     capsys.readouterr()
@@ -290,7 +278,8 @@ def test_bad_inputs_exit_2_name_the_problem_and_write_nothing(
     shutil.copy(evaluation_dir / "metrics.json", no_predictions / "metrics.json")
     episode = tmp_path / "episode"
     episode.mkdir()
-    (episode / "episode.json").write_text("{}")
+    (episode / "result.json").write_text("{}")  # what trajbackdoor.closed_loop writes per episode
+    (episode / "steps.csv").write_text("t_s\n0.0\n")
     other = tmp_path / "marks.csv"
     other.write_text("sample_id,mark,viewed_order\nnuscenes/scene-0103/17,suspicious,1\n")
     cases = [

@@ -9,7 +9,9 @@
   --out OUT``): ``metrics.json`` (names the dataset and split), ``predictions.npz`` (clean test
   inputs) and, for the backdoor protocol, ``predictions_triggered.npz`` (the triggered inputs
   themselves, their TAR and trigger slot) and ``baseline_predictions[_triggered].npz`` with
-  ``--baseline-run``. Panels: the clean and the triggered version of each test sample.
+  ``--baseline-run``. Panels: the clean and the triggered version of each test sample. The triggered
+  inputs' target future is the TAR; the panel draws the TAR as such and the truth (the dataset's
+  future) as the target's future.
 - a closed-loop episode folder: not readable yet (refused with a clear message).
 
 Anything else is refused with one line naming the folder and what is missing.
@@ -44,8 +46,8 @@ PREDICTION_FILES = {
 }
 PREDICTION_KEYS = ("sample_id", "index", "xy", "probs")
 TRIGGERED_KEYS = (*PREDICTION_KEYS, *SCENE_FIELDS, "tar_xy", "trigger_slot")
-#: Files that mark a closed-loop episode folder (the closed-loop package writes them).
-EPISODE_MARKERS = ("episode.json", "episodes", "closed_loop.json")
+#: Files that mark a closed-loop episode folder, or a grid of them (written by trajbackdoor.closed_loop.runner).
+EPISODE_MARKERS = (("result.json", "steps.csv"), ("manifest.json", "episodes"))
 
 
 def source_kind(source: Path) -> str:
@@ -56,10 +58,10 @@ def source_kind(source: Path) -> str:
         return "defense"
     if (source / EVALUATION_FILE).is_file():
         return "evaluation"
-    if any((source / name).exists() for name in EPISODE_MARKERS):
+    if any(all((source / name).exists() for name in marker) for marker in EPISODE_MARKERS):
         raise ConfigError(
-            f"{source}: a closed-loop episode folder; the workbench cannot replay episodes yet "
-            "(give a defense's --out folder or an evaluation folder)"
+            f"{source}: a closed-loop episode folder (or a grid of them); the workbench cannot replay episodes "
+            "yet (give a defense's --out folder or an evaluation folder)"
         )
     raise ConfigError(
         f"{source}: neither a defense's output (report.json + samples.parquet) nor an evaluation "
@@ -312,6 +314,12 @@ def evaluation_payload(source: Path, data: str | Path | None = None) -> Workbenc
         pos, found = _aligned(files["triggered"], values, index)
         safe = np.maximum(pos, 0)
         scenes = SceneArrays(**{name: np.asarray(values[name])[safe] for name in SCENE_FIELDS})
+        # the triggered input's target future is the TAR (drawn on its own): draw the truth there instead
+        truth = dataset.take(index, ["fut_xy", "fut_valid"])
+        scenes.fut_xy = np.array(scenes.fut_xy, dtype=np.float32)
+        scenes.fut_valid = np.array(scenes.fut_valid, dtype=bool)
+        scenes.fut_xy[:, 0] = truth["fut_xy"][:, 0]
+        scenes.fut_valid[:, 0] = truth["fut_valid"][:, 0]
         predictions = [_prediction_rows(run_name, values, pos, found)]
         if "baseline_triggered" in loaded:
             bpos, bfound = _aligned(files["baseline_triggered"], loaded["baseline_triggered"], index)
