@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from trajbackdoor.core.errors import ConfigError
-from trajbackdoor.experiments.pack import PACKED_FILE, pack_results
+from trajbackdoor.experiments.pack import PACKED_FILE, pack_results, require_weights
 from trajbackdoor.experiments.runner import CACHE_DIR, GridSummary, run_recipe
 from trajbackdoor.experiments.tasks import node_dir, read_node
 from trajbackdoor.report.builder import build_report
@@ -140,6 +140,21 @@ def test_the_size_guard_refuses_large_files_unless_lifted(tmp_path: Path) -> Non
     assert not (tmp_path / "refused").exists()  # refused before anything is written
     assert pack_results(results, tmp_path / "lifted", partials=True, max_file_mb=None).partials == 1
     assert pack_results(results, tmp_path / "larger", partials=True, max_file_mb=2.5).partials == 1
+    # a finished training whose weights are over the limit (a larger model): refused, or left out when asked
+    big = results / CACHE_DIR / "train" / "00ff00ff00ff00ff"
+    (big / "run").mkdir(parents=True)
+    (big / "node.json").write_text("{}")
+    (big / "run" / "best.pt").write_bytes(b"\0" * 2_000_000)
+    (big / "run" / "log.csv").write_text("epoch\n0\n")
+    with pytest.raises(ConfigError, match=r"best\.pt \(2\.00 MB\).*--drop-large-weights"):
+        pack_results(results, tmp_path / "refused-big")
+    dropped = pack_results(results, tmp_path / "dropped-big", drop_large_weights=True)
+    packed_big = tmp_path / "dropped-big" / CACHE_DIR / "train" / big.name
+    assert dropped.dropped_weights == 1 and dropped.dropped_bytes == 2_000_000
+    assert (packed_big / "run" / "log.csv").exists() and not (packed_big / "run" / "best.pt").exists()
+    assert json.loads((packed_big / PACKED_FILE).read_text())["dropped"] == ["run/best.pt"]
+    with pytest.raises(ConfigError, match=r"best\.pt left out when this results folder was packed"):
+        require_weights(packed_big / "run", ("best",))
     with pytest.raises(ConfigError, match="unknown weights"):
         pack_results(results, tmp_path / "bad", weights=("final",))
 

@@ -116,6 +116,12 @@ def register(app: CliApp) -> None:
         no_size_limit: bool = typer.Option(
             False, "--no-size-limit", help="No file size limit (a copy between machines, not for git)."
         ),
+        drop_large_weights: bool = typer.Option(
+            False,
+            "--drop-large-weights",
+            help="Leave finished trainings' weights over --max-file-mb out instead of refusing (recorded: a node "
+            "that needs them stops with an error naming them).",
+        ),
     ) -> None:
         """Copy what a grid cannot rebuild (run records, trained models, evaluations) without its datasets.
 
@@ -127,7 +133,9 @@ def register(app: CliApp) -> None:
 
         kept = () if weights.strip() == "none" else tuple(w.strip() for w in weights.split(",") if w.strip())
         limit = None if no_size_limit else max_file_mb
-        summary = pack_results(results, out, partials=partials, weights=kept, max_file_mb=limit)
+        summary = pack_results(
+            results, out, partials=partials, weights=kept, max_file_mb=limit, drop_large_weights=drop_large_weights
+        )
         nodes = ", ".join(f"{count} {kind}" for kind, count in sorted(summary.nodes.items())) or "no nodes"
         largest, largest_name = summary.largest_file
         Console().print(

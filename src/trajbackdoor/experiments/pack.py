@@ -24,7 +24,8 @@ A grid that runs across several sittings on machines that do not outlive them (t
 A pack meant for git stays small by a guard: a file larger than ``max_file_mb`` (1.5 MB by default;
 a training in progress's ``last.ckpt`` is ~3.5 MB for the ``small`` model, the ``paper`` model's
 weights 5.9 MB) refuses the whole pack, naming the files, before anything is written; ``max_file_mb
-= None`` lifts it (a copy between machines, not for git).
+= None`` lifts it (a copy between machines, not for git), and ``drop_large_weights`` leaves the
+finished trainings' weights over the limit out instead (recorded as below).
 
 What was left out of a finished training is written into ``packed.json`` beside its ``node.json``,
 so that a later node that needs it fails with that reason (:func:`require_weights`) instead of
@@ -144,18 +145,40 @@ def _plan(
     return copies, dropped, summary
 
 
+def _drop_large_weights(
+    copies: list[tuple[Path, Path]], dropped: dict[Path, list[str]], summary: PackSummary, max_file_mb: float
+) -> list[tuple[Path, Path]]:
+    """``copies`` without the finished trainings' weight files over ``max_file_mb``; ``dropped`` and ``summary``
+    record them."""
+    kept = []
+    weight_names = {f"{which}.pt" for which in WEIGHTS}
+    for source, relative in copies:
+        parts = relative.parts  # _cache/train/<key>/run/<which>.pt
+        is_weights = len(parts) == 5 and parts[1] == "train" and parts[3] == "run" and parts[4] in weight_names
+        if is_weights and not parts[2].startswith(".") and source.stat().st_size > max_file_mb * 1e6:
+            dropped.setdefault(Path(*parts[:3]), []).append(parts[4])
+            summary.dropped_weights += 1
+            summary.dropped_bytes += source.stat().st_size
+            continue
+        kept.append((source, relative))
+    return kept
+
+
 def pack_results(
     results: str | Path,
     out: str | Path,
     partials: bool = False,
     weights: Sequence[str] = DEFAULT_WEIGHTS,
     max_file_mb: float | None = DEFAULT_MAX_FILE_MB,
+    drop_large_weights: bool = False,
 ) -> PackSummary:
     """Copy the part of the results folder ``results`` that its grid cannot rebuild into ``out`` (new).
 
     ``weights``: the weight files a finished training keeps (of ``best``, ``last``); ``max_file_mb``: refuse
-    the pack if a file to copy is larger (None: no limit). Written under a temporary name and renamed: ``out``
-    is complete or absent, and a refused pack writes nothing.
+    the pack if a file to copy is larger (None: no limit); ``drop_large_weights``: leave a finished training's
+    weight file over that limit out instead (recorded like ``weights``: a node that needs it stops with an error
+    naming it), e.g. the ``paper`` model's 5.9 MB weights of a grid whose later runs do not read them. Written
+    under a temporary name and renamed: ``out`` is complete or absent, and a refused pack writes nothing.
     """
     results, out = Path(results), Path(out)
     cache = results / CACHE_DIR
@@ -168,6 +191,8 @@ def pack_results(
         raise ConfigError(f"{out}: exists; pack into a new folder")
     copies, dropped, summary = _plan(results, partials, weights)
     summary.out = out
+    if drop_large_weights and max_file_mb is not None:
+        copies = _drop_large_weights(copies, dropped, summary, max_file_mb)
     sizes = [(source.stat().st_size, str(relative)) for source, relative in copies]
     if max_file_mb is not None:
         large = sorted((size, name) for size, name in sizes if size > max_file_mb * 1e6)
@@ -182,7 +207,8 @@ def pack_results(
             )
             raise ConfigError(
                 f"{results}: {len(large)} file(s) over the pack's limit of {max_file_mb:g} MB: {shown}{more} "
-                f"({hint}); pass --max-file-mb with a larger limit, or --no-size-limit for a copy between machines "
+                f"({hint}); pass --max-file-mb with a larger limit, --drop-large-weights to leave such weights out "
+                "(a node that needs them then stops, naming them), or --no-size-limit for a copy between machines "
                 "that is not for git"
             )
     with atomic_directory(out) as tmp:
@@ -193,7 +219,7 @@ def pack_results(
         for node, names in dropped.items():
             record = {
                 "dropped": [f"run/{name}" for name in names],
-                "why": "left out by `experiment pack` (--weights); the original results folder has them",
+                "why": "left out by `experiment pack` (--weights, --drop-large-weights); the original folder has them",
             }
             (tmp / node / PACKED_FILE).write_text(json.dumps(record, indent=2) + "\n")
     summary.bytes = sum(size for size, _ in sizes)
