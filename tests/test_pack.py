@@ -170,3 +170,25 @@ def test_pack_refuses_a_folder_that_is_not_a_grid_and_an_existing_target(tmp_pat
     (tmp_path / "out").mkdir()
     with pytest.raises(ConfigError, match="exists"):
         pack_results(tmp_path, tmp_path / "out")
+
+
+def test_the_pack_command_guards_the_size_and_parses_the_weights(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from trajbackdoor.cli.app import main
+
+    results = tmp_path / "results"
+    checkpoint = results / CACHE_DIR / "train" / ".0123abcd.partial" / "run" / "checkpoints" / "last.ckpt"
+    checkpoint.parent.mkdir(parents=True)
+    checkpoint.write_bytes(b"\0" * 2_000_000)
+    pack = ["experiment", "pack", str(results), "--partials"]
+    with pytest.raises(SystemExit) as refused:
+        main([*pack, "--out", str(tmp_path / "a")])
+    assert refused.value.code == 2 and "over the pack's limit of 1.5 MB" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+    main([*pack, "--out", str(tmp_path / "b"), "--no-size-limit", "--weights", "none"])
+    assert "1 trainings in progress" in " ".join(capsys.readouterr().out.split())  # rich wraps lines
+    assert (tmp_path / "b" / CACHE_DIR / "train" / ".0123abcd.partial").is_dir()
+    with pytest.raises(SystemExit) as bad:
+        main([*pack, "--out", str(tmp_path / "c"), "--no-size-limit", "--weights", "x"])
+    assert bad.value.code == 2 and "unknown weights x" in capsys.readouterr().err
