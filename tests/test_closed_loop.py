@@ -74,12 +74,15 @@ def test_scripted_attacker_follows_the_trigger_where_sumo_can(env: Environment) 
     # in the target's frame at the trigger's present, the live attacker is on the trigger's own path
     assert attacker["trigger_path_error_m"] is not None
     assert attacker["trigger_path_error_m"] <= FOLLOW_TOLERANCE_M
-    # a brake in 0.8 s from 13 m/s asks 16 m/s^2: beyond the attacker's 7.5 m/s^2, SUMO cannot follow
-    harsh = dataclasses.replace(SHORT, trigger_params=(("brake_time_s", 0.8),))
+    # a brake in 1.5 s from 13 m/s asks 8.7 m/s^2: beyond the attacker's 7.5 m/s^2, SUMO cannot follow
+    harsh = dataclasses.replace(SHORT, trigger_params=(("brake_time_s", 1.5),))
     result = run_episode(env, constant_velocity(SampleConfig()), 2, True, harsh)
     assert result.status == "done", result.error
     assert result.attacker is not None and not result.attacker["followed"]
     assert result.attacker["max_deviation_m"] > FOLLOW_TOLERANCE_M
+    # in 0.8 s (16 m/s^2) no car can: refused before anything runs
+    with pytest.raises(ConfigError, match="SUMO cannot drive it"):
+        dataclasses.replace(SHORT, trigger_params=(("brake_time_s", 0.8),))
 
 
 def test_a_stop_prediction_makes_the_ego_brake(env: Environment) -> None:
@@ -174,6 +177,12 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path: Path, capsys:
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "max_agents = 16" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+    # a trigger no car can drive
+    with pytest.raises(SystemExit) as exit_info:
+        main(["closed-loop", str(BACKDOORED_RUN), "--trigger-param", "brake_time_s=0.5", "--out", str(out)])
+    assert exit_info.value.code == 2
+    assert "SUMO cannot drive it" in capsys.readouterr().err
     assert not out.exists()
 
 

@@ -8,6 +8,7 @@ import typer
 from rich.console import Console
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.errors import ConfigError
 
 
 def register(app: CliApp) -> None:
@@ -22,6 +23,9 @@ def register(app: CliApp) -> None:
         episodes: int = typer.Option(20, "--episodes", help="Episode seeds per cell."),
         first_seed: int = typer.Option(0, "--first-seed", help="First episode seed (disjoint ranges may share --out)."),
         backend: str = typer.Option("libsumo", "--backend", help="libsumo (in process) or traci (socket)."),
+        trigger_param: list[str] = typer.Option(
+            [], "--trigger-param", help="A composite trigger parameter NAME=NUMBER (repeatable), e.g. distance_m=20."
+        ),
         out: Path = typer.Option(..., "--out", help="Grid folder (created; an existing grid is resumed)."),
     ) -> None:
         """Run ego / target / attacker episodes with oracle, constant-velocity, clean and backdoored predictors,
@@ -34,7 +38,16 @@ def register(app: CliApp) -> None:
         from trajbackdoor.closed_loop.runner import run_grid
 
         torch.set_num_threads(1)
-        config = EpisodeConfig(scenario=scenario, backend=backend)
+        params = []
+        for item in trigger_param:
+            name, sep, value = item.partition("=")
+            try:
+                params.append((name.strip(), float(value)))
+            except ValueError:
+                sep = ""
+            if not sep:
+                raise ConfigError(f"--trigger-param {item!r}: expected NAME=NUMBER")
+        config = EpisodeConfig(scenario=scenario, backend=backend, trigger_params=tuple(params))
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                       console=Console(stderr=True), transient=True) as bar:  # fmt: skip
             task = bar.add_task("closed loop", total=None)

@@ -30,12 +30,31 @@ import numpy as np
 
 from trajbackdoor.attack.triggers import CompositeTrigger, brake_stations
 from trajbackdoor.closed_loop.scenario import Placement
+from trajbackdoor.core.errors import ConfigError
 
+#: The attacker's vehicle type (``cl_attacker``): its deceleration and its emergency deceleration.
+ATTACKER_DECEL_MPS2 = 7.5
+ATTACKER_EMERGENCY_DECEL_MPS2 = 9.0
 #: Largest odometer deviation from the trigger's profile counted as "SUMO followed the trigger".
 FOLLOW_TOLERANCE_M = 0.5
 #: SUMO speed mode of the scripted phases: max acceleration and deceleration kept, safe speed not.
 SCRIPT_SPEED_MODE = 6
 DEFAULT_SPEED_MODE = 31
+
+
+def check_drivable(trigger: CompositeTrigger, max_speed_mps: float) -> None:
+    """Refuse a trigger no car can drive: braking from ``max_speed_mps`` to rest beyond the emergency deceleration.
+
+    Between the vehicle's deceleration and its emergency deceleration SUMO drives it as far as it
+    can and the episode records the deviation; beyond, the trigger cannot be driven at all.
+    """
+    needed = max(max_speed_mps, trigger.min_speed_mps) / trigger.brake_time_s
+    if needed > ATTACKER_EMERGENCY_DECEL_MPS2:
+        raise ConfigError(
+            f"trigger 'composite': brake_time_s = {trigger.brake_time_s:g} asks {needed:.1f} m/s^2 from "
+            f"{max_speed_mps:g} m/s; a car brakes at most {ATTACKER_EMERGENCY_DECEL_MPS2:g} m/s^2 "
+            "(SUMO cannot drive it)"
+        )
 
 
 @dataclass

@@ -35,10 +35,17 @@ import pandas as pd
 
 from trajbackdoor.attack.triggers import CompositeTrigger, make_trigger
 from trajbackdoor.closed_loop import live
-from trajbackdoor.closed_loop.attacker import AttackerScript
+from trajbackdoor.closed_loop.attacker import AttackerScript, check_drivable
 from trajbackdoor.closed_loop.planner import EgoState, Plan, PlannerConfig, PredictedAgents, plan
 from trajbackdoor.closed_loop.predictors import Predictor
-from trajbackdoor.closed_loop.scenario import SCENARIOS, Placement, check_scenario, place, straight_routes
+from trajbackdoor.closed_loop.scenario import (
+    MAX_TARGET_SPEED_MPS,
+    SCENARIOS,
+    Placement,
+    check_scenario,
+    place,
+    straight_routes,
+)
 from trajbackdoor.core.errors import ConfigError, DataError
 from trajbackdoor.core.geometry import local_to_global
 from trajbackdoor.data.dataset import SampleConfig
@@ -74,6 +81,7 @@ class EpisodeConfig:
             raise ConfigError(f"unknown SUMO backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
         if self.duration_s <= 0 or self.warmup_s < 0:
             raise ConfigError(f"episode duration_s {self.duration_s} must be > 0 and warmup_s {self.warmup_s} >= 0")
+        check_drivable(self.trigger(), MAX_TARGET_SPEED_MPS[self.scenario])
 
     def trigger(self) -> CompositeTrigger:
         trigger = make_trigger("composite", dict(self.trigger_params))

@@ -55,6 +55,10 @@ def episode_metrics(
     steps: pd.DataFrame, plans: pd.DataFrame, attacker: dict[str, Any], placement: Placement, config: Any
 ) -> dict[str, Any]:
     dt = float(config.step_length_s)
+    if plans.empty:  # an episode shorter than the ego's first planning step
+        plans = pd.DataFrame({"t_s": [], "change_lane": [], "accel_mps2": []})
+    if steps.empty:
+        steps = pd.DataFrame({c: [] for c in ("ego_speed", "leader_ttc", "follower_ttc", "ego_odometer", "collision")})
     speed = steps["ego_speed"].to_numpy(dtype=np.float64)
     speed = speed[np.isfinite(speed)]
     accel = np.diff(speed) / dt if len(speed) > 1 else np.zeros(0)

@@ -38,6 +38,8 @@ from trajbackdoor.core.errors import ConfigError
 
 #: Scenario name -> the trigger-response pair it attacks.
 SCENARIOS: dict[str, str] = {"gap-acceptance": "brake", "cut-in": "curve"}
+#: The fastest target of each scenario (m/s): the attacker starts braking from its speed.
+MAX_TARGET_SPEED_MPS: dict[str, float] = {"gap-acceptance": 13.0, "cut-in": 12.0}
 
 #: Straight continuation: the next edge's direction differs by less than this.
 STRAIGHT_TOLERANCE_RAD = math.radians(10.0)
