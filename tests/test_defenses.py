@@ -16,7 +16,9 @@ from trajbackdoor.data.dataset import Dataset, DatasetWriter, SampleConfig, empt
 from trajbackdoor.data.maps import RoadMap
 from trajbackdoor.defenses.base import (
     DEFENSES,
+    Defense,
     DefenseInputs,
+    DefenseOptions,
     DefenseReport,
     get_defense,
     load_defenses,
@@ -470,3 +472,26 @@ def test_kmeans_does_not_depend_on_the_thread_count(sumo: Dataset) -> None:
                 fits.append(fit_kmeans(features, k, seed=0))
         assert fits[0][1] == fits[1][1]
         np.testing.assert_array_equal(fits[0][0], fits[1][0])
+
+
+def test_a_defense_takes_its_options_class_from_its_type_parameter() -> None:
+    from trajbackdoor.defenses.offroad import OffroadOptions
+
+    class PlantedOptions(DefenseOptions):
+        share: float = 0.5
+
+    class Planted(Defense[PlantedOptions]):
+        """A defense declared the way every registered one is."""
+
+    assert Planted.Options is PlantedOptions
+    assert Planted(share="0.25").options.share == 0.25  # parsed into the parameter's class
+    with pytest.raises(ConfigError, match="options are OffroadOptions, expected PlantedOptions"):
+        Planted(OffroadOptions())
+    with pytest.raises(TypeError, match="its type parameter PlantedOptions"):
+
+        class Disagreeing(Defense[PlantedOptions]):
+            Options = OffroadOptions
+
+    for name, cls in load_defenses().items():  # every registered defense: defaults build its own options class
+        assert cls.Options is not DefenseOptions, name
+        assert type(cls().options) is cls.Options, name

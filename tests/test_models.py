@@ -11,11 +11,12 @@ import torch
 
 from trajbackdoor.core.errors import ModelError
 from trajbackdoor.models.autobot import AutoBotEgo, build_autobot, with_path
-from trajbackdoor.models.base import MODELS, Batch
+from trajbackdoor.models.base import MODELS, Batch, Prediction, Predictor, Prunable, SocialAttention, Trainable
 from trajbackdoor.models.baselines import ConstantVelocity
 from trajbackdoor.models.layers import dropout_mask, fast_dropout, keep_mask, lane_channels, lane_features
 from trajbackdoor.models.losses import autobot_loss, nll_per_mode
 from trajbackdoor.models.synthetic import plausible_batch
+from trajbackdoor.training.config import import_models
 
 SHAPES = {"max_lanes": 12, "lane_points": 10}
 
@@ -283,3 +284,50 @@ def test_keep_mask_in_bf16_and_at_the_ends_of_the_probability_range() -> None:
     assert abs(float(keep32.mean()) - 0.7) < 0.01 and torch.unique(keep32).tolist() == [0.0, 1.0]
     assert torch.equal(keep_mask(x, 1e-7, scale=2.0), torch.full_like(x, 2.0))  # rounds to p = 0: all kept
     assert not bool(keep_mask(x, 1.0 - 1e-7).any())  # rounds to p = 1: all dropped
+
+
+#: What each built-in model offers beyond the Predictor contract (a model registered later is checked
+#: against Predictor only).
+CAPABILITIES = {
+    "autobot-ego": {Trainable, SocialAttention, Prunable},
+    "constant-velocity": set(),
+    "wayformer": {Trainable, Prunable},
+}
+
+
+def _registered_models() -> dict[str, torch.nn.Module]:
+    import_models()
+    torch.manual_seed(0)
+    return {name: factory(preset="small", modes=2, **SHAPES).eval() for name, factory in sorted(MODELS.items())}
+
+
+def test_every_registered_model_is_a_predictor_and_has_the_capabilities_it_claims() -> None:
+    models = _registered_models()
+    assert set(CAPABILITIES) <= set(models)
+    batch = batch_for(4, seed=1)
+    for name, model in models.items():
+        assert isinstance(model, Predictor), name
+        with torch.no_grad():
+            prediction, embedding = model(batch), model.embed(batch)
+        assert isinstance(prediction, Prediction) and prediction.xy.shape[0] == 4, name
+        assert embedding.ndim == 2 and embedding.shape[0] == 4, name
+        assert isinstance(model.trainable, bool) and model.trainable == isinstance(model, Trainable), name
+        has = {capability for capability in (Trainable, SocialAttention, Prunable) if isinstance(model, capability)}
+        if name in CAPABILITIES:
+            assert has == CAPABILITIES[name], name
+        if isinstance(model, SocialAttention):
+            with torch.no_grad():
+                weights = model.social_attention(batch)
+            assert weights.shape == (4, batch.hist_xy.shape[1]), name
+            assert torch.allclose(weights.sum(-1), torch.ones(4), atol=1e-5), name
+        if isinstance(model, Prunable):
+            linear1, linear2 = model.prunable_layer()
+            owned = {id(module) for module in model.modules()}
+            assert id(linear1) in owned and id(linear2) in owned, name
+            assert linear1.out_features == linear2.in_features, name  # the ReLU units between them
+
+
+def test_a_module_without_the_interface_is_not_a_predictor() -> None:
+    layer = torch.nn.Linear(2, 2)
+    assert not isinstance(layer, Predictor)
+    assert not isinstance(layer, (Trainable, SocialAttention, Prunable))

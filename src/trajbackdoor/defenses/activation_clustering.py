@@ -43,14 +43,11 @@ def two_means(embeddings: NDArray[np.floating], components: int, seed: int) -> t
 
 
 @register_defense("activation-clustering")
-class ActivationClustering(EmbeddingDefense):
+class ActivationClustering(EmbeddingDefense[ActivationClusteringOptions]):
     """Data-side (needs a run): 2-means on the PCA of embeddings per pseudo-class; flags a small cluster."""
-
-    Options = ActivationClusteringOptions
 
     def score_class(self, embeddings: NDArray[np.float64], everything: NDArray[np.float64]) -> ClassScores:
         options = self.options
-        assert isinstance(options, ActivationClusteringOptions)
         labels, distance = two_means(embeddings, options.components, options.seed)
         sizes = np.bincount(labels, minlength=2)
         share = sizes / len(labels)

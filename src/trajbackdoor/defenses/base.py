@@ -9,9 +9,11 @@ the paper's inspection budget, which assumes the defender knows which clusters h
 report against the truth is the job of :mod:`trajbackdoor.defenses.evaluator`, the same for every
 defense.
 
-Defenses are registered by name in :data:`DEFENSES` with :func:`register_defense`. Every module of
-the :mod:`trajbackdoor.defenses` package is imported by :func:`load_defenses`, so adding a defense
-touches one file: write the module, decorate the class.
+A defense is generic in its options: ``class XDefense(Defense[XOptions])`` types ``self.options`` as
+``XOptions`` and sets ``XDefense.Options`` (what ``--option KEY=VALUE`` is parsed into) from the
+same parameter, so the two cannot disagree. Defenses are registered by name in :data:`DEFENSES` with
+:func:`register_defense`. Every module of the :mod:`trajbackdoor.defenses` package is imported by
+:func:`load_defenses`, so adding a defense touches one file: write the module, decorate the class.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import pkgutil
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Generic, TypeVar, cast, get_args, get_origin
 
 import numpy as np
 import pandas as pd
@@ -186,8 +188,12 @@ class DefenseOptions(pydantic.BaseModel):
     model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
 
 
-class Defense:
-    """A data-side defense. Subclasses set ``name``, ``Options`` and implement :meth:`run`.
+#: The options type of a defense (``Defense[OptionsT]``).
+OptionsT = TypeVar("OptionsT", bound=DefenseOptions)
+
+
+class Defense(Generic[OptionsT]):
+    """A defense. Subclasses set ``name`` and implement :meth:`run`; ``class X(Defense[XOptions])`` sets ``Options``.
 
     ``needs_run``: whether the defense needs a trained run directory (``--run``). ``kind``: one of
     :data:`DEFENSE_KINDS` (data-side: flags training samples; test-time: flags triggered inputs and
@@ -197,12 +203,30 @@ class Defense:
     name: ClassVar[str] = ""
     needs_run: ClassVar[bool] = False
     kind: ClassVar[str] = "data-side"
+    #: The options class, from the type parameter (a shared base generic in a bound type variable takes the bound).
     Options: ClassVar[type[DefenseOptions]] = DefenseOptions
 
-    def __init__(self, options: DefenseOptions | None = None, **values: Any):
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        declared = _declared_options(cls)
+        if declared is None:
+            return
+        own = cls.__dict__.get("Options")
+        if own is not None and own is not declared:
+            raise TypeError(f"{cls.__name__}.Options is {own.__name__}, its type parameter {declared.__name__}")
+        cls.Options = declared
+
+    def __init__(self, options: OptionsT | None = None, **values: Any):
         if options is not None and values:
             raise ConfigError(f"defense {self.name!r}: give options or keyword values, not both")
-        self.options = options if options is not None else parse_options(self.Options, values, self.name)
+        if options is not None and not isinstance(options, self.Options):
+            raise ConfigError(
+                f"defense {self.name!r}: options are {type(options).__name__}, expected {self.Options.__name__}"
+            )
+        # parse_options builds self.Options, which __init_subclass__ set from OptionsT
+        self.options: OptionsT = (
+            options if options is not None else cast(OptionsT, parse_options(self.Options, values, self.name))
+        )
 
     def run(self, inputs: DefenseInputs) -> DefenseReport:
         raise NotImplementedError
@@ -214,6 +238,20 @@ class Defense:
     @classmethod
     def description(cls) -> str:
         return (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
+
+
+def _declared_options(cls: type) -> type[DefenseOptions] | None:
+    """The options class of ``class X(Defense[Y])`` (``Y``, or its bound where ``Y`` is a type variable)."""
+    for base in cls.__dict__.get("__orig_bases__", ()):
+        origin = get_origin(base)
+        if not (isinstance(origin, type) and issubclass(origin, Defense)):
+            continue
+        (argument,) = get_args(base)
+        if isinstance(argument, TypeVar):
+            argument = argument.__bound__
+        if isinstance(argument, type) and issubclass(argument, DefenseOptions):
+            return argument
+    return None
 
 
 def parse_options(options_type: type[DefenseOptions], values: Mapping[str, Any], defense: str) -> DefenseOptions:
@@ -241,11 +279,14 @@ def parse_option_pairs(pairs: Sequence[str]) -> dict[str, str]:
 
 
 #: name -> defense class; filled by :func:`register_defense`, complete after :func:`load_defenses`.
-DEFENSES: dict[str, type[Defense]] = {}
+DEFENSES: dict[str, type[Defense[Any]]] = {}
+
+#: A defense class (what :func:`register_defense` hands back unchanged).
+DefenseT = TypeVar("DefenseT", bound="type[Defense[Any]]")
 
 
-def register_defense(name: str) -> Callable[[type[Defense]], type[Defense]]:
-    def decorate(cls: type[Defense]) -> type[Defense]:
+def register_defense(name: str) -> Callable[[DefenseT], DefenseT]:
+    def decorate(cls: DefenseT) -> DefenseT:
         if name in DEFENSES and DEFENSES[name] is not cls:
             raise ValueError(f"defense {name!r} registered twice ({DEFENSES[name].__name__}, {cls.__name__})")
         cls.name = name
@@ -255,7 +296,7 @@ def register_defense(name: str) -> Callable[[type[Defense]], type[Defense]]:
     return decorate
 
 
-def load_defenses() -> dict[str, type[Defense]]:
+def load_defenses() -> dict[str, type[Defense[Any]]]:
     """Import the modules of :mod:`trajbackdoor.defenses` that register defenses; the registry.
 
     A module whose source never mentions ``register_defense`` (e.g. the training-side masking noise,
@@ -273,7 +314,7 @@ def load_defenses() -> dict[str, type[Defense]]:
     return DEFENSES
 
 
-def get_defense(name: str, options: Mapping[str, Any] | None = None) -> Defense:
+def get_defense(name: str, options: Mapping[str, Any] | None = None) -> Defense[Any]:
     """The defense ``name`` with ``options``; an unknown name raises :class:`ConfigError` listing the known."""
     registry = load_defenses()
     if name not in registry:

@@ -191,14 +191,11 @@ def flag_top(scores: NDArray[np.float64], share: float) -> NDArray[np.bool_]:
 
 
 @register_defense("clustering")
-class ClusteringDefense(Defense):
+class ClusteringDefense(Defense[ClusteringOptions]):
     """k-means on target futures for k in k_min..k_max: the paper's and an honest inspection budget."""
-
-    Options = ClusteringOptions
 
     def run(self, inputs: DefenseInputs) -> DefenseReport:
         options = self.options
-        assert isinstance(options, ClusteringOptions)
         if options.k_max < options.k_min:
             raise ConfigError(f"defense 'clustering': k_max {options.k_max} < k_min {options.k_min}")
         dataset = inputs.dataset

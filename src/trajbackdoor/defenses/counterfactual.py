@@ -74,10 +74,8 @@ def final_spread_m(xy: NDArray[np.floating], probs: NDArray[np.floating]) -> NDA
 
 
 @register_defense("counterfactual")
-class CounterfactualRemoval(TestTimeDefense):
+class CounterfactualRemoval(TestTimeDefense[CounterfactualOptions]):
     """Test-time: predicts without each neighbour in turn; flags inputs whose prediction one agent moves abnormally."""
-
-    Options = CounterfactualOptions
 
     def __init__(self, options: CounterfactualOptions | None = None, **values: object):
         super().__init__(options, **values)
@@ -85,7 +83,6 @@ class CounterfactualRemoval(TestTimeDefense):
 
     def agent_scores(self, model: torch.nn.Module, arrays: dict[str, NDArray], fit: bool) -> AgentScores:
         options = self.options
-        assert isinstance(options, CounterfactualOptions)
         base = predictions(model, arrays, options.batch_size)
         candidates, bins = neighbour_candidates(arrays)
         n, a = candidates.shape

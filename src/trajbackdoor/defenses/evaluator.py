@@ -312,7 +312,7 @@ def test_time_report(defense: Any, model: Any, inputs: Any) -> DefenseReport:
 
     from trajbackdoor.defenses.model_access import model_arrays
 
-    options = defense.test_options
+    options = defense.options
     dataset = inputs.dataset
     setting = evaluation_inputs(dataset, inputs.manifest, options)
     test_rows = setting.test_rows

@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseOptions, DefenseReport, register_defense
+from trajbackdoor.models.base import Prunable, Trainable
 
 #: Files of a run folder copied into the repaired run (its weights replaced).
 RUN_FILES = ("config.yaml", "model.json", "environment.json")
@@ -74,17 +75,14 @@ class FinePruningOptions(DefenseOptions):
 
 
 def prunable_layer(model: torch.nn.Module) -> tuple[torch.nn.Linear, torch.nn.Linear]:
-    """The (input, output) linear layers around the last encoder layer's ReLU units (AutoBot-Ego's last social
-    layer, or what a model's own ``prunable_layer()`` names, e.g. Wayformer's)."""
-    own = getattr(model, "prunable_layer", None)
-    if callable(own):
-        return own()
-    social = getattr(model, "social", None)
-    if social is None or not len(social) or not hasattr(social[-1], "linear1"):
+    """The (input, output) linear layers around the last encoder layer's ReLU units: what the model's
+    ``prunable_layer()`` names (:class:`~trajbackdoor.models.base.Prunable`: AutoBot-Ego's last social layer,
+    Wayformer's last encoder layer)."""
+    if not isinstance(model, Prunable):
         raise ConfigError(
             f"fine-pruning: model {type(model).__name__} has no known last encoder layer (implemented for autobot-ego)"
         )
-    return social[-1].linear1, social[-1].linear2
+    return model.prunable_layer()
 
 
 def unit_activations(model: torch.nn.Module, arrays: dict[str, NDArray], batch_size: int) -> NDArray[np.float64]:
@@ -126,9 +124,9 @@ def fine_tune(
 
     if steps == 0:
         return []
-    loss_of: Any = getattr(model, "loss", None)
-    if loss_of is None:
+    if not isinstance(model, Trainable):
         raise ConfigError(f"fine-pruning: model {type(model).__name__} is not trainable (no loss)")
+    loss_of = model.loss
     rng = np.random.default_rng(seed)
     optimiser = torch.optim.Adam(model.parameters(), lr=lr)
     n = len(arrays["hist_xy"])
@@ -148,14 +146,13 @@ def fine_tune(
 
 
 @register_defense("fine-pruning")
-class FinePruning(Defense):
+class FinePruning(Defense[FinePruningOptions]):
     """Model repair (needs a run): prunes the last encoder layer's least active units, fine-tunes on clean val."""
 
     kind: ClassVar[str] = "model-repair"
     needs_run: ClassVar[bool] = True
-    Options = FinePruningOptions
 
-    def __init__(self, options: DefenseOptions | None = None, **values: Any):
+    def __init__(self, options: FinePruningOptions | None = None, **values: Any):
         super().__init__(options, **values)
         self.repaired: torch.nn.Module | None = None
         self.run_dir: Path | None = None
@@ -166,7 +163,6 @@ class FinePruning(Defense):
         from trajbackdoor.training.inference import load_run
 
         options = self.options
-        assert isinstance(options, FinePruningOptions)
         if inputs.run_dir is None:
             raise ConfigError(f"defense {self.name!r} needs a trained run (--run)")
         dataset = inputs.dataset

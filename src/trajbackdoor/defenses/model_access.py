@@ -1,7 +1,8 @@
 """What the model-needing defenses read from a trained model: embeddings, attention, counterfactual predictions.
 
 Every defense goes through these few functions so that it sees only the uniform model interface
-(``forward``, ``embed``, and ``social_attention`` where a model has it) and the model's arrays of
+(:class:`~trajbackdoor.models.base.Predictor`: ``forward``, ``embed``; and ``social_attention`` where a
+model has it, :class:`~trajbackdoor.models.base.SocialAttention`) and the model's arrays of
 the samples, never the attack's manifest. Inputs are the model's arrays (``BATCH_ARRAYS``) as a
 mapping or a :class:`~trajbackdoor.data.dataset.Dataset`; outputs are numpy arrays in input order.
 
@@ -20,7 +21,7 @@ from numpy.typing import NDArray
 
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.data.torch_data import ArraySource, source_length, take_arrays
-from trajbackdoor.models.base import BATCH_ARRAYS, Batch
+from trajbackdoor.models.base import BATCH_ARRAYS, Batch, SocialAttention
 from trajbackdoor.training.inference import batched_outputs, predict
 
 #: Default samples per forward pass.
@@ -96,14 +97,14 @@ def embeddings(
 def social_attention(
     model: torch.nn.Module, source: ArraySource, indices: NDArray[np.integer] | None = None, batch_size: int = 512
 ) -> NDArray[np.float32]:
-    """The target's attention weights over the agents ``[N, A]`` (``model.social_attention``)."""
-    method: Any = getattr(model, "social_attention", None)
-    if method is None:
+    """The target's attention weights over the agents ``[N, A]`` (``model.social_attention``, a
+    :class:`~trajbackdoor.models.base.SocialAttention` model)."""
+    if not isinstance(model, SocialAttention):
         raise ConfigError(
             f"model {type(model).__name__} has no social_attention(batch); the social-attention filter needs "
             "a model that exposes it (autobot-ego)"
         )
-    return model_outputs(model, source, method, indices, batch_size)
+    return model_outputs(model, source, model.social_attention, indices, batch_size)
 
 
 def present_positions(arrays: Mapping[str, NDArray]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:

@@ -31,14 +31,13 @@ class MaskingOptions(DefenseOptions, EffectOptions):
 
 
 @register_defense("masking")
-class MaskingNoise(Defense):
+class MaskingNoise(Defense[MaskingOptions]):
     """Training-side (needs a run): retrains the run's config with masking noise (the paper's masking)."""
 
     kind: ClassVar[str] = "training-side"
     needs_run: ClassVar[bool] = True
-    Options = MaskingOptions
 
-    def __init__(self, options: DefenseOptions | None = None, **values: Any):
+    def __init__(self, options: MaskingOptions | None = None, **values: Any):
         super().__init__(options, **values)
         self.trained: Path | None = None
 
@@ -46,7 +45,6 @@ class MaskingNoise(Defense):
         from trajbackdoor.defenses.retrain import backdoor_effect, retrain_run, training_calls
 
         options = self.options
-        assert isinstance(options, MaskingOptions)
         if inputs.run_dir is None:
             raise ConfigError(f"defense {self.name!r} needs a trained run (--run)")
         from trajbackdoor.training.inference import load_run

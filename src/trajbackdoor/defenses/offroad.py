@@ -67,14 +67,11 @@ def target_future_offroad(
 
 
 @register_defense("offroad")
-class OffroadDefense(Defense):
+class OffroadDefense(Defense[OffroadOptions]):
     """Flags training samples whose target future leaves the drivable area (vehicle centre, any point)."""
-
-    Options = OffroadOptions
 
     def run(self, inputs: DefenseInputs) -> DefenseReport:
         options = self.options
-        assert isinstance(options, OffroadOptions)
         dataset = inputs.dataset
         rows = inputs.rows()
         offroad, valid, judged = target_future_offroad(dataset, rows, options.tolerance_m)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import pandas as pd
@@ -68,11 +68,14 @@ class ClassScores:
     info: dict[str, Any]
 
 
-class EmbeddingDefense(Defense):
+#: The options of an embedding defense (its own subclass of :class:`EmbeddingOptions`).
+EmbeddingOptionsT = TypeVar("EmbeddingOptionsT", bound=EmbeddingOptions)
+
+
+class EmbeddingDefense(Defense[EmbeddingOptionsT]):
     """Loads the run, embeds the split, assigns pseudo-classes; subclasses implement :meth:`score_class`."""
 
     needs_run: ClassVar[bool] = True
-    Options: ClassVar[type[DefenseOptions]] = EmbeddingOptions
 
     def score_class(self, embeddings: NDArray[np.float64], everything: NDArray[np.float64]) -> ClassScores:
         """Scores of one pseudo-class's ``embeddings``; ``everything``: the embeddings of all examined samples."""
@@ -83,7 +86,6 @@ class EmbeddingDefense(Defense):
         from trajbackdoor.training.inference import load_run
 
         options = self.options
-        assert isinstance(options, EmbeddingOptions)
         if inputs.run_dir is None:
             raise ConfigError(f"defense {self.name!r} needs a trained run (--run)")
         dataset = inputs.dataset
@@ -121,7 +123,6 @@ class EmbeddingDefense(Defense):
     def score_embeddings(self, vectors: NDArray[np.float64], labels: NDArray[np.int64]) -> ClassScores:
         """Scores of every sample from its pseudo-class (the part the tests drive with planted embeddings)."""
         options = self.options
-        assert isinstance(options, EmbeddingOptions)
         n = len(labels)
         scores = np.full(n, np.nan)
         flagged = np.zeros(n, dtype=bool)

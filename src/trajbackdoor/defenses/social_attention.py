@@ -21,7 +21,13 @@ from numpy.typing import NDArray
 
 from trajbackdoor.defenses.base import register_defense
 from trajbackdoor.defenses.model_access import predictions, social_attention
-from trajbackdoor.defenses.testtime import AgentScores, RelevanceBins, TestTimeDefense, neighbour_candidates
+from trajbackdoor.defenses.testtime import (
+    AgentScores,
+    RelevanceBins,
+    TestTimeDefense,
+    TestTimeOptions,
+    neighbour_candidates,
+)
 
 #: Weights below this count as this (log of 0 is not a figure).
 WEIGHT_FLOOR = 1e-6
@@ -34,15 +40,15 @@ def relative_log_weight(weights: NDArray[np.floating], present: NDArray[np.bool_
 
 
 @register_defense("social-attention")
-class SocialAttentionFilter(TestTimeDefense):
+class SocialAttentionFilter(TestTimeDefense[TestTimeOptions]):
     """Test-time: flags inputs where one agent gets anomalously much of the target's social attention for its place."""
 
-    def __init__(self, options: object | None = None, **values: object):
-        super().__init__(options, **values)  # type: ignore[arg-type]
+    def __init__(self, options: TestTimeOptions | None = None, **values: object):
+        super().__init__(options, **values)
         self.bins: RelevanceBins | None = None
 
     def agent_scores(self, model: torch.nn.Module, arrays: dict[str, NDArray], fit: bool) -> AgentScores:
-        options = self.test_options
+        options = self.options
         base = predictions(model, arrays, options.batch_size)
         weights = social_attention(model, arrays, None, options.batch_size)
         candidates, bins = neighbour_candidates(arrays)

@@ -69,14 +69,11 @@ def spectral_scores(
 
 
 @register_defense("spectral")
-class SpectralSignatures(EmbeddingDefense):
+class SpectralSignatures(EmbeddingDefense[SpectralOptions]):
     """Data-side (needs a run): squared projection of embeddings on the top singular vector, per pseudo-class."""
-
-    Options = SpectralOptions
 
     def score_class(self, embeddings: NDArray[np.float64], everything: NDArray[np.float64]) -> ClassScores:
         options = self.options
-        assert isinstance(options, SpectralOptions)
         scores, top_share = spectral_scores(embeddings, everything if options.centre == "global-median" else None)
         count = min(len(scores), math.ceil(options.removal_factor * options.expected_poison_share * len(scores) - 1e-9))
         flagged = np.zeros(len(scores), dtype=bool)

@@ -21,7 +21,7 @@ The harness that builds clean and triggered test inputs and scores the result ag
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import pydantic
@@ -156,23 +156,21 @@ class Examination:
     columns: dict[str, NDArray] = field(default_factory=dict)
 
 
-class TestTimeDefense(Defense):
+#: The options of a test-time defense (its own subclass of :class:`TestTimeOptions`, or that class).
+TestTimeOptionsT = TypeVar("TestTimeOptionsT", bound=TestTimeOptions)
+
+
+class TestTimeDefense(Defense[TestTimeOptionsT]):
     """A defense that flags triggered inputs and mitigates their predictions (subclasses: :meth:`agent_scores`)."""
 
     __test__ = False  # not a pytest class
     kind: ClassVar[str] = "test-time"
     needs_run: ClassVar[bool] = True
-    Options: ClassVar[type[DefenseOptions]] = TestTimeOptions
 
-    def __init__(self, options: DefenseOptions | None = None, **values: Any):
+    def __init__(self, options: TestTimeOptionsT | None = None, **values: Any):
         super().__init__(options, **values)
         self.threshold: float | None = None
         self.calibration: dict[str, Any] = {}
-
-    @property
-    def test_options(self) -> TestTimeOptions:
-        assert isinstance(self.options, TestTimeOptions)
-        return self.options
 
     def agent_scores(self, model: torch.nn.Module, arrays: dict[str, NDArray], fit: bool) -> AgentScores:
         """Per-agent suspicion; with ``fit``, the inputs are clean and the defense fits its statistics first."""
@@ -185,7 +183,7 @@ class TestTimeDefense(Defense):
         judged = scores[np.isfinite(scores)]
         if len(judged) == 0:
             raise ConfigError("test-time calibration: no clean input has a neighbour to judge")
-        self.threshold = float(np.quantile(judged, 1.0 - self.test_options.false_alarm_rate))
+        self.threshold = float(np.quantile(judged, 1.0 - self.options.false_alarm_rate))
         self.calibration = {
             "threshold": self.threshold,
             "n_calibration": len(scores),
@@ -216,7 +214,7 @@ class TestTimeDefense(Defense):
                 redo = predictions(
                     model,
                     remove_agents({k: v[rows] for k, v in arrays.items()}, removed[rows]),
-                    self.test_options.batch_size,
+                    self.options.batch_size,
                 )
                 xy[rows], probs[rows] = redo["xy"], redo["probs"]
                 calls += len(rows)

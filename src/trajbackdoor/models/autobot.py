@@ -399,6 +399,12 @@ class AutoBotEgo(nn.Module):
         lane_xy = _zero_invalid(tensors["lane_xy"].float(), lane_valid, "lane_xy")
         return hist_xy, hist_valid, lane_xy, lane_valid
 
+    def prunable_layer(self) -> tuple[nn.Linear, nn.Linear]:
+        """The (input, output) linear layers around the ReLU units of the last social layer (fine-pruning):
+        the layer that writes the target's context."""
+        last: EncoderLayer = self.social[-1]  # type: ignore[assignment]
+        return last.linear1, last.linear2
+
     def social_attention(self, batch: Batch) -> torch.Tensor:
         """The target's attention weights over the agents [B, A] in the last social layer (for defenses).
 
