@@ -1,0 +1,96 @@
+"""Counterfactual agent removal on the training data: a poisoned row is an input with the trigger in it.
+
+The test-time defense (:mod:`~trajbackdoor.defenses.counterfactual`) asks of one input: which neighbour,
+removed, moves the model's prediction in a way no clean agent at that place does? A poisoned training
+row holds the trigger, and a model that learned the backdoor reacts to it there as on a test input, so
+the same score, computed with the model trained on the data, flags training rows.
+
+What the defender has: the (possibly poisoned) training data and the model trained on it, no clean
+data it can trust. So the clean statistics (the relevance bins' tails, the threshold) are fitted on a
+seeded subset of the examined split itself. At the ratios an attacker would use (5-10 %) the poisoned
+rows are a minority of that subset, and the bins' tails are high quantiles of per-agent shifts over
+thousands of agents, which a few per cent of triggers move little; the ``causal`` score counts every
+forward move of the prediction when an agent behind the target is removed without any calibration.
+The manifest is read only to report, never to fit or flag.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pydantic
+import torch
+from numpy.typing import NDArray
+
+from trajbackdoor.core.errors import ConfigError
+from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseReport, register_defense
+from trajbackdoor.defenses.counterfactual import CounterfactualOptions, CounterfactualRemoval
+from trajbackdoor.defenses.model_access import model_arrays
+
+
+class CounterfactualDataOptions(CounterfactualOptions):
+    #: at most this many seeded rows of the split are examined (None: all of them)
+    max_samples: int | None = pydantic.Field(default=None, ge=1)
+
+
+def counterfactual_scores(
+    model: torch.nn.Module, arrays: dict[str, NDArray], options: CounterfactualDataOptions
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.int64], dict[str, Any]]:
+    """Scores ``[N]``, flags ``[N]`` and suspect slots ``[N]`` of ``arrays``, fitted on a seeded subset of them.
+
+    Returns the calibration record too (threshold, subset size, model calls).
+    """
+    n = len(arrays["hist_xy"])
+    if n == 0:
+        raise ConfigError("counterfactual-data: the split has no samples")
+    fields = set(CounterfactualOptions.model_fields)
+    removal = CounterfactualRemoval(**{k: v for k, v in options.model_dump().items() if k in fields})
+    rng = np.random.default_rng(options.seed)
+    fit_rows = np.sort(rng.choice(n, size=min(options.calibration_samples, n), replace=False))
+    calibration = removal.calibrate(model, {name: value[fit_rows] for name, value in arrays.items()})
+    examined = removal.examine(model, arrays)
+    calibration = {**calibration, "examine_model_calls": examined.model_calls}
+    return examined.scores, examined.flagged, examined.suspect_slot, calibration
+
+
+@register_defense("counterfactual-data")
+class CounterfactualData(Defense[CounterfactualDataOptions]):
+    """Data-side: flags training rows whose prediction (by the model trained on them) one neighbour moves abnormally."""
+
+    needs_run = True
+    kind = "data-side"
+
+    def run(self, inputs: DefenseInputs) -> DefenseReport:
+        from trajbackdoor.training.inference import load_run
+
+        if inputs.run_dir is None:
+            raise ConfigError(f"defense {self.name!r} needs the run trained on the data (--run)")
+        options = self.options
+        rows = inputs.rows()
+        if options.max_samples is not None and options.max_samples < len(rows):
+            chosen = np.random.default_rng(options.seed).choice(len(rows), size=options.max_samples, replace=False)
+            rows = rows[np.sort(chosen)]
+        model, _ = load_run(inputs.run_dir, inputs.dataset)
+        scores, flagged, suspect, calibration = counterfactual_scores(
+            model, model_arrays(inputs.dataset, rows), options
+        )
+        summary: dict[str, Any] = {
+            "n_samples": len(rows),
+            "n_judged": int(np.isfinite(scores).sum()),
+            "n_flagged": int(flagged.sum()),
+            **calibration,
+        }
+        if inputs.manifest is not None:
+            summary["n_poisoned"] = int(np.isin(rows, inputs.poisoned_rows()).sum())
+        return DefenseReport(
+            defense=self.name,
+            split=inputs.split,
+            rows=rows,
+            sample_ids=inputs.dataset.meta["sample_id"].to_numpy(dtype=str)[rows],
+            scores=scores.astype(np.float64),
+            flagged=flagged,
+            summary=summary,
+            options=options.model_dump(),
+            columns={"suspect_slot": suspect.astype(np.int64)},
+        )
