@@ -109,3 +109,35 @@ def test_report_markdown_shows_raw_html_from_results_as_text() -> None:
     )
     assert "<script" not in text and "<img" not in text and "<b>" not in text and "<i>" not in text
     assert "&lt;script>" in text and "ratio < 5 % & ok" in text  # text that is no tag is unchanged
+
+
+# ------------------------------------------------------------------------------ output that is not a terminal
+
+
+def test_plain_progress_prints_a_line_every_tenth_and_on_a_new_description() -> None:
+    import io
+
+    from rich.console import Console
+
+    from trajbackdoor.core.console import PlainProgress
+
+    out = io.StringIO()
+    progress = PlainProgress(Console(file=out, width=200))
+    task = progress.add_task("simulate train", total=100)
+    for _ in range(100):
+        progress.advance(task)
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 11  # 1 % (the first step), then 10 %, 20 %, ..., 100 %
+    assert lines[1].startswith("simulate train: 10/100 (10 %)") and lines[-1].startswith("simulate train: 100/100")
+    progress.update(task, description="train 1234abcd")  # the grid's next node: a line even within a tenth
+    assert out.getvalue().splitlines()[-1].startswith("train 1234abcd: 100/100")
+
+
+def test_show_value_is_for_people_not_a_repr() -> None:
+    from pydantic_core import PydanticUndefined
+
+    from trajbackdoor.core.console import show_value
+
+    assert show_value({"off_road": 3, "short": 1}) == "off_road=3, short=1"
+    assert show_value([0.0, 0.25]) == "[0, 0.25]" and show_value(1 / 3) == "0.3333"
+    assert show_value(PydanticUndefined) == "required"

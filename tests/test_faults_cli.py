@@ -303,3 +303,23 @@ def test_plot_refuses_to_overwrite_unless_asked(tmp_path: Path) -> None:
     assert "--overwrite" in line and figure.read_bytes() == b"an earlier figure"
     assert _run([*args, "--overwrite"]).returncode == 0
     assert figure.read_bytes()[:4] == b"\x89PNG"
+
+
+# ------------------------------------------------------------------------------ output that is not a terminal
+
+
+def test_piped_tables_print_whole_with_defaults_as_values() -> None:
+    plain = {name: value for name, value in os.environ.items() if name != "COLUMNS"}  # no width asked for
+    result = _run(["list", "defenses"], env=plain)  # captured: not a terminal
+    assert result.returncode == 0, result.stderr
+    assert "…" not in result.stdout and "PydanticUndefined" not in result.stdout
+    assert "activation-clustering" in result.stdout and "shares=[0, 0.25, 0.5, 0.75, 0.9]" in result.stdout
+
+
+def test_piped_training_prints_a_line_per_epoch(tmp_path: Path) -> None:
+    args = ["train", "--data", str(tiny_sumo()), "--out", str(tmp_path / "run"), "--modes", "1", "--epochs", "2"]
+    result = _run([*args, "--limit-train", "16", "--limit-val", "8", "--learning-curve-samples", "0"])
+    assert result.returncode == 0, result.stderr
+    lines = [line for line in result.stdout.splitlines() if line.startswith("epoch ")]
+    assert [line.split(":")[0] for line in lines] == ["epoch 1/2", "epoch 2/2"]
+    assert "train loss" in lines[0] and "val minADE_5" in lines[0]

@@ -82,6 +82,7 @@ def main(argv: list[str] | None = None) -> None:
     if debug:
         args.remove("--debug")
     processes.install_stop_handlers()  # Ctrl-C and SIGTERM stop the workers too (core/processes.py)
+    _help_width()
     try:
         # standalone_mode=False hands back the status typer would exit with (typer.Exit, Ctrl-C -> 130)
         code = build_app()(args, standalone_mode=False)
@@ -106,6 +107,20 @@ def main(argv: list[str] | None = None) -> None:
         _interrupted()
     if isinstance(code, int) and code != 0:
         sys.exit(code)
+
+
+#: the width of ``--help`` when the output is not a terminal (rich's 80 columns squeezed option help into
+#: 20-character columns); a terminal's own width, or TERMINAL_WIDTH, wins
+HELP_WIDTH = 120
+
+
+def _help_width() -> None:
+    import typer.rich_utils
+
+    from trajbackdoor.core.console import wide_layout
+
+    if typer.rich_utils.MAX_WIDTH is None and wide_layout():
+        typer.rich_utils.MAX_WIDTH = HELP_WIDTH
 
 
 def _interrupted() -> NoReturn:

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console, make_progress
 
 
 def register(app: CliApp) -> None:
@@ -39,8 +39,8 @@ def register(app: CliApp) -> None:
         split = split or infer_split(src)
         dirs = scenario_dirs(src)
         n_dirs = min(len(dirs), limit) if limit else len(dirs)
-        console = Console(stderr=True)
-        with Progress(
+        console = make_console(stderr=True)
+        with make_progress(
             TextColumn("importing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
         ) as progress:
             task = progress.add_task("scenarios", total=n_dirs)
@@ -55,7 +55,7 @@ def register(app: CliApp) -> None:
                 progress=lambda done: progress.update(task, completed=done),
             )
         skipped = ", ".join(f"{reason}: {count}" for reason, count in sorted(report.skipped.items())) or "none"
-        Console(soft_wrap=True).print(
+        make_console(soft_wrap=True).print(
             f"wrote {report.n_samples} samples from {report.n_scenarios} scenarios to {report.path}; "
             f"skipped: {skipped}; successors outside the local maps dropped: {report.dropped_successors}"
         )

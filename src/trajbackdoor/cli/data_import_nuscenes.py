@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console, make_progress
 
 
 def register(app: CliApp) -> None:
@@ -40,9 +40,9 @@ def register(app: CliApp) -> None:
         check_output_free(out)
         challenge_split_name(version, split)
         check_dataroot(dataroot, version)
-        console = Console(stderr=True)
+        console = make_console(stderr=True)
         console.print(f"loading nuScenes {version} tables from {dataroot} (the devkit takes a while on trainval)")
-        with Progress(
+        with make_progress(
             TextColumn("importing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
         ) as progress:
             task = progress.add_task("instances", total=None)
@@ -57,7 +57,7 @@ def register(app: CliApp) -> None:
                 progress=lambda done, total: progress.update(task, completed=done, total=total),
             )
         resumed = f", {report.resumed_shards} of {report.n_shards} shards reused" if report.resumed_shards else ""
-        Console(soft_wrap=True).print(
+        make_console(soft_wrap=True).print(
             f"wrote {report.n_samples} samples of {report.n_instances} instances ({report.n_scenes} scenes) to "
             f"{report.path}{resumed}; dangling lane connections dropped: {report.dropped_connections}"
         )

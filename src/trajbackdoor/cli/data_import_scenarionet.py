@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console, make_progress
 from trajbackdoor.core.errors import ConfigError
 
 
@@ -38,8 +38,8 @@ def register(app: CliApp) -> None:
         if not types:
             raise ConfigError("--target-types: give at least one agent type")
         n_files = len(scenario_files(src)[:limit] if limit else scenario_files(src))
-        console = Console(stderr=True)
-        with Progress(
+        console = make_console(stderr=True)
+        with make_progress(
             TextColumn("importing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
         ) as progress:
             task = progress.add_task("files", total=n_files)
@@ -54,7 +54,7 @@ def register(app: CliApp) -> None:
                 progress=lambda done: progress.update(task, completed=done),
             )
         skipped = ", ".join(f"{reason}: {count}" for reason, count in sorted(report.skipped.items())) or "none"
-        Console().print(
+        make_console().print(
             f"wrote {report.n_samples} samples from {report.n_files} files ({report.n_scenes} scenes) to "
             f"{report.path}; skipped: {skipped}"
         )

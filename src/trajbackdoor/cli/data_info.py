@@ -6,9 +6,9 @@ import json
 from pathlib import Path
 
 import typer
-from rich.console import Console
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console
 from trajbackdoor.report.terminal import print_dataset_summary
 
 
@@ -28,4 +28,4 @@ def register(app: CliApp) -> None:
         if as_json:
             typer.echo(json.dumps(summary, indent=2, default=str))
         else:
-            print_dataset_summary(summary, Console())
+            print_dataset_summary(summary, make_console())

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TaskID, TextColumn, TimeElapsedColumn
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console, make_progress, show_value
 from trajbackdoor.core.errors import ConfigError
 
 
@@ -38,9 +38,9 @@ def register(app: CliApp) -> None:
         sumo.network_spec(network)
         check_output_free(out)
         per_split = sumo.split_minutes(network, minutes=minutes, preset=preset)
-        console = Console(stderr=True)
+        console = make_console(stderr=True)
         columns = (TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-        with Progress(*columns, console=console, transient=False) as progress:
+        with make_progress(*columns, console=console, transient=False) as progress:
             tasks: dict[str, TaskID] = {}
 
             def report(step: str, done: float, total: float) -> None:
@@ -55,5 +55,5 @@ def register(app: CliApp) -> None:
 
         dataset = load_dataset(path)
         splits = ", ".join(f"{s} {n}" for s, n in dataset.info["splits"].items())
-        skipped = dataset.info["skipped"]
-        console.print(f"wrote {path}: {len(dataset)} samples ({splits}); skipped: {skipped or 'none'}")
+        skipped = show_value(dataset.info["skipped"]) if dataset.info["skipped"] else "none"
+        console.print(f"wrote {path}: {len(dataset)} samples ({splits}); skipped: {skipped}")

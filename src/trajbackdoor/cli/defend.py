@@ -6,15 +6,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.console import Console
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console
 from trajbackdoor.report.terminal import _fmt, print_defense_outcome
 
 if TYPE_CHECKING:  # imported in the commands: building the CLI stays light
     pass
 
-console = Console()
+console = make_console()
 
 
 def register(app: CliApp) -> None:

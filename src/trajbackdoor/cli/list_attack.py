@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from rich.console import Console
 from rich.table import Table
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console
 
 
 def register(app: CliApp) -> None:
@@ -21,7 +21,7 @@ def register(app: CliApp) -> None:
             info = describe_trigger(cls)
             params = "\n".join(f"{k}={v}" for k, v in info["params"].items())
             table.add_row(name, "\n".join(cls.modes), params, info["description"])
-        Console().print(table)
+        make_console().print(table)
 
     @group.command("responses")
     def list_responses() -> None:
@@ -33,7 +33,7 @@ def register(app: CliApp) -> None:
             info = describe_response(cls)
             params = "\n".join(f"{k}={v}" for k, v in info["params"].items())
             table.add_row(name, params, info["description"])
-        Console().print(table)
+        make_console().print(table)
 
 
 def _table(*headers: str) -> Table:

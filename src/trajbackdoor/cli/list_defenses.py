@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from rich.console import Console
 from rich.table import Table
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console, show_value
 
 
 def register(app: CliApp) -> None:
@@ -19,10 +19,9 @@ def register(app: CliApp) -> None:
         table = Table("name (kind)", "needs run", "options (defaults)", "what it does")
         for name, cls in sorted(load_defenses().items()):
             fields = cls.Options.model_fields
-            options = ", ".join(f"{key}={_short(field.default)}" for key, field in fields.items())
+            # a default from a factory (a list) is shown as its value, not pydantic's PydanticUndefined
+            options = ", ".join(
+                f"{key}={show_value(field.get_default(call_default_factory=True))}" for key, field in fields.items()
+            )
             table.add_row(f"{name}\n({cls.kind})", "yes" if cls.needs_run else "no", options, cls.description())
-        Console().print(table)
-
-
-def _short(value: object) -> str:
-    return f"{value:.4g}" if isinstance(value, float) else str(value)
+        make_console().print(table)

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console
 
 #: Data shapes a preset records for reference only: a run takes them from its dataset.
 SHAPE_KEYS = ("history_frames", "future_frames", "max_agents", "max_lanes", "lane_points")
@@ -60,7 +60,7 @@ def register(app: CliApp) -> None:
                     "\n".join(f"{k}={v}" for k, v in hyper.items()) or "-",
                     doc,
                 )
-        console = Console()
+        console = make_console()
         console.print(table)
         console.print(
             f"shapes from the default dataset ({', '.join(f'{k} {v}' for k, v in shapes.items())}); "

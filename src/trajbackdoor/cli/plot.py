@@ -6,9 +6,9 @@ import json
 from pathlib import Path
 
 import typer
-from rich.console import Console
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console
 from trajbackdoor.core.errors import ConfigError, DataError
 
 PREDICTIONS_FILE = "predictions.npz"
@@ -69,7 +69,7 @@ def register(app: CliApp) -> None:
 
         target = figure_free(png_path(out, f"scene-{index}.png"), overwrite)
         path = plot_dataset_scene(load_dataset(dataset_dir), index, target)
-        Console().print(f"wrote {path}")
+        make_console().print(f"wrote {path}")
 
     @group.command("predictions")
     def predictions(
@@ -117,7 +117,7 @@ def register(app: CliApp) -> None:
             dataset, row, figure_free(png_path(out, f"predictions-{row}.png"), overwrite), predictions=xy[position],
             prediction_probs=probs[position],
         )  # fmt: skip
-        console = Console()
+        console = make_console()
         manifest = dataset.manifest
         if manifest is not None and "row" in manifest.columns:
             entry = manifest[manifest["row"].to_numpy() == row]

@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console
 
 
 def register(app: CliApp) -> None:
@@ -29,4 +29,4 @@ def register(app: CliApp) -> None:
         for run in runs:  # a garbage log.csv: one line naming it, before anything is drawn
             read_log(run / LOG_FILE)
         path = plot_learning_curves(list(runs), out)
-        Console().print(f"wrote {path}")
+        make_console().print(f"wrote {path}")

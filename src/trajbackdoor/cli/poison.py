@@ -7,10 +7,10 @@ from pathlib import Path
 from typing import Any
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console, make_progress, show_value
 from trajbackdoor.core.errors import ConfigError
 
 
@@ -61,11 +61,11 @@ def register(app: CliApp) -> None:
         from trajbackdoor.attack.poison import poison_dataset
         from trajbackdoor.data.dataset import load_dataset
 
-        console = Console(stderr=True)
+        console = make_console(stderr=True)
         trigger_params = parse_params(trigger_param, "--trigger-param")
         response_params = parse_params(response_param, "--response-param")
         columns = (TextColumn("poison"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-        with Progress(*columns, console=console, transient=True) as progress:
+        with make_progress(*columns, console=console, transient=True) as progress:
             task = progress.add_task("poison", total=None)
 
             def report(done: int, total: int) -> None:
@@ -84,5 +84,5 @@ def register(app: CliApp) -> None:
             f"wrote {path}: {per_split} samples poisoned ({attack['n_requested']} asked) with "
             f"{attack['trigger']}/{attack['response']} (seed {attack['seed']}); "
             f"{attack['n_tar_within_2m']} of them with a TAR ending within 2 m of the truth; "
-            f"skipped on the way: {attack['skipped'] or 'none'}"
+            f"skipped on the way: {show_value(attack['skipped']) if attack['skipped'] else 'none'}"
         )

@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console
 
 
 def register(app: CliApp) -> None:
@@ -28,7 +28,7 @@ def register(app: CliApp) -> None:
 
         check_results_dir(results)
         path = build_report(results, out, overwrite=overwrite, beside=beside)
-        Console().print(f"wrote {path / 'report.md'} and {path / 'report.html'}")
+        make_console().print(f"wrote {path / 'report.md'} and {path / 'report.html'}")
 
 
 def check_results_dir(results: Path) -> None:

@@ -6,15 +6,15 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console
 
 #: The masking noises of :data:`trajbackdoor.defenses.masking.NOISES`, named here so that building the
 #: CLI does not import torch (tests/test_cli_ux.py checks the two agree).
 NOISE_NAMES = ("drop-past", "mask-half-past", "mask-agents")
 
-console = Console()
+console = make_console()
 
 
 def register(app: CliApp) -> None:

@@ -25,8 +25,9 @@ from typing import Any
 
 import pandas as pd
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
+from trajbackdoor.core.console import make_console, make_progress
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.core.lock import folder_lock
 from trajbackdoor.experiments.executors import Executor, make_executor
@@ -239,12 +240,13 @@ class _NullProgress:
 def _progress(enabled: bool, console: Console | None) -> Any:
     if not enabled:
         return _NullProgress()
-    return Progress(
+    # a live bar on a terminal, a line per node elsewhere (core/console.py)
+    return make_progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
-        console=console or Console(stderr=True),
+        console=console or make_console(stderr=True),
         transient=False,
     )
 

@@ -446,7 +446,7 @@ def _train(config: TrainConfig, resume: bool, callbacks: Sequence[L.Callback], h
         num_sanity_val_steps=0,
         use_distributed_sampler=False,
         default_root_dir=run_dir,
-        callbacks=[recorder, *callbacks, *_progress_bar(config.progress)],
+        callbacks=[recorder, *callbacks, *_progress_bar(config.progress, run_dir)],
     )
     module = TrajectoryModule(model, config)
     data = SplitData(dataset, train_indices, val_indices, config)
@@ -554,12 +554,45 @@ def resume_run(
     return train(requested, resume=True, callbacks=callbacks)
 
 
-def _progress_bar(enabled: bool) -> list[L.Callback]:
+def _progress_bar(enabled: bool, run_dir: Path | None = None) -> list[L.Callback]:
+    """A live bar on a terminal; elsewhere (a pipe, a log file) a line per epoch (:class:`EpochLines`)."""
     if not enabled:
         return []
+    from trajbackdoor.core.console import is_terminal
+
+    if not is_terminal() and run_dir is not None:
+        return [EpochLines(run_dir)]
     from lightning.pytorch.callbacks import RichProgressBar
 
     return [RichProgressBar(leave=True)]
+
+
+class EpochLines(L.Callback):
+    """One plain line per finished epoch, read from the row :class:`RunRecorder` has just written.
+
+    Why: a rich bar prints nothing when the output is not a terminal, so a piped or logged training
+    (``make demo``) showed nothing for minutes. Rank 0 only; listed after the recorder, so its row is there.
+    """
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = run_dir
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not trainer.is_global_zero:
+            return
+        from trajbackdoor.core.console import make_console
+
+        rows = read_log(self.run_dir / LOG_FILE)
+        if not rows:
+            return
+        row = rows[-1]
+        shown = [f"{name.replace('_', ' ', 1)} {float(row[name]):.4g}" for name in _EPOCH_LINE if row.get(name)]
+        line = f"epoch {int(row['epoch']) + 1}/{trainer.max_epochs}: " + ", ".join(shown)
+        make_console().print(f"{line} ({float(row['time_s']):.1f} s)", highlight=False, soft_wrap=True)
+
+
+#: the log columns an epoch line shows
+_EPOCH_LINE = ("train_loss", "val_minADE_5", "val_minFDE_5", "lc_follow_tar_share")
 
 
 def _resumed_config(run_dir: Path, requested: TrainConfig) -> TrainConfig:
