@@ -16,7 +16,7 @@ The manifest is read only to report, never to fit or flag.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pydantic
@@ -24,14 +24,25 @@ import torch
 from numpy.typing import NDArray
 
 from trajbackdoor.core.errors import ConfigError
-from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseReport, register_defense
+from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseOptions, DefenseReport, register_defense
 from trajbackdoor.defenses.counterfactual import CounterfactualOptions, CounterfactualRemoval
-from trajbackdoor.defenses.model_access import model_arrays
+from trajbackdoor.defenses.model_access import BATCH_SIZE, model_arrays
 
 
-class CounterfactualDataOptions(CounterfactualOptions):
+class CounterfactualDataOptions(DefenseOptions):
+    """The test-time defense's scoring options (no test inputs, no trigger: the data is what is examined)."""
+
+    score: Literal["causal", "relevance", "uncertainty", "naive"] = "causal"
+    #: share of the calibration rows whose score passes the threshold
+    false_alarm_rate: float = pydantic.Field(default=0.05, gt=0.0, lt=1.0)
+    #: seeded rows of the examined split that the clean statistics and the threshold are fitted on
+    calibration_samples: int = pydantic.Field(default=500, ge=10)
     #: at most this many seeded rows of the split are examined (None: all of them)
     max_samples: int | None = pydantic.Field(default=None, ge=1)
+    batch_size: int = pydantic.Field(default=BATCH_SIZE, ge=1)
+    #: inputs per block; each block is one forward over its (input, neighbour) pairs
+    block_samples: int = pydantic.Field(default=128, ge=1)
+    seed: int = 0
 
 
 def counterfactual_scores(
@@ -44,8 +55,8 @@ def counterfactual_scores(
     n = len(arrays["hist_xy"])
     if n == 0:
         raise ConfigError("counterfactual-data: the split has no samples")
-    fields = set(CounterfactualOptions.model_fields)
-    removal = CounterfactualRemoval(**{k: v for k, v in options.model_dump().items() if k in fields})
+    shared = set(CounterfactualOptions.model_fields) & set(CounterfactualDataOptions.model_fields)
+    removal = CounterfactualRemoval(**{k: v for k, v in options.model_dump().items() if k in shared})
     rng = np.random.default_rng(options.seed)
     fit_rows = np.sort(rng.choice(n, size=min(options.calibration_samples, n), replace=False))
     calibration = removal.calibrate(model, {name: value[fit_rows] for name, value in arrays.items()})
