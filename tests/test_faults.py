@@ -141,3 +141,38 @@ def test_show_value_is_for_people_not_a_repr() -> None:
     assert show_value({"off_road": 3, "short": 1}) == "off_road=3, short=1"
     assert show_value([0.0, 0.25]) == "[0, 0.25]" and show_value(1 / 3) == "0.3333"
     assert show_value(PydanticUndefined) == "required"
+
+
+# ------------------------------------------------------------------------------ a run that travels
+
+
+def test_a_run_records_its_training_attack_and_answers_without_its_data(sumo: Dataset, tmp_path: Path) -> None:
+    from trajbackdoor.attack.poison import poison_dataset
+    from trajbackdoor.attack.setting import recorded_setting
+    from trajbackdoor.core.errors import ModelError
+    from trajbackdoor.training.attack_record import ATTACK_FILE, read_training_data_record, training_attack_setting
+    from trajbackdoor.training.config import TrainConfig
+    from trajbackdoor.training.trainer import train
+
+    tar = {"min_radius_m": 20.0}
+    out = tmp_path / "poisoned"
+    poisoned = load_dataset(poison_dataset(sumo, "spatial-front", "curve", 0.1, 0, out, None, None, tar))
+    quick = {"epochs": 1, "modes": 1, "limit_train_samples": 16, "limit_val_samples": 8, "progress": False}
+    run = train(TrainConfig(data=poisoned.path, out=tmp_path / "run", learning_curve_samples=0, **quick))
+    expected, fingerprint = recorded_setting(poisoned), poisoned.fingerprint
+    assert expected is not None
+    shutil.move(poisoned.path, tmp_path / "moved")  # the run travels without its training data
+    setting = training_attack_setting(run)
+    assert setting is not None
+    assert {**setting.as_dict(), "source": ""} == {**expected.as_dict(), "source": ""}
+    assert setting.response_params["min_radius_m"] == 20.0
+    record = read_training_data_record(run)
+    assert record is not None and record["attack"]["ratio"] == 0.1
+    assert record["dataset"]["fingerprint"] == fingerprint
+    assert record["dataset"]["base_fingerprint"] == sumo.fingerprint
+
+    clean_run = train(TrainConfig(data=sumo.path, out=tmp_path / "clean", model="constant-velocity", **quick))
+    assert training_attack_setting(clean_run) is None
+    (clean_run / ATTACK_FILE).unlink()  # a run from before the record: said so, not guessed
+    with pytest.raises(ModelError, match=r"attack\.json: missing"):
+        training_attack_setting(clean_run)

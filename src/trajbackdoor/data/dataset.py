@@ -535,7 +535,10 @@ def dataset_fingerprint(dataset: Dataset) -> dict[str, str]:
     else:
         headers.update(json.dumps(dataset.base.fingerprint, sort_keys=True).encode())
         rows = dataset.path / "overlay" / "rows.npy"
-        headers.update(rows.read_bytes() if rows.exists() else b"")
+        try:
+            headers.update(rows.read_bytes())
+        except OSError as exc:
+            raise DataError(f"{rows}: unreadable ({exc.strerror})") from exc
         files = sorted((dataset.path / "overlay").glob("*.npy"))
     for file in files:
         headers.update(file.name.encode())

@@ -56,6 +56,7 @@ from trajbackdoor.data.torch_data import (
 from trajbackdoor.defenses.masking import noise_by_name
 from trajbackdoor.evaluation import metrics
 from trajbackdoor.models.base import Batch, Prediction
+from trajbackdoor.training.attack_record import record_training_data
 from trajbackdoor.training.config import (
     CONFIG_FILE,
     LAST_CHECKPOINT,
@@ -637,6 +638,7 @@ def _start_run_dir(
         "base": dataset.info.get("base"),
     }
     write_json(run_dir / "environment.json", env)
+    record_training_data(run_dir, dataset)  # attack.json: the run says what it was trained on
     n_parameters = sum(p.numel() for p in model.parameters())
     write_json(
         run_dir / MODEL_FILE,
