@@ -13,7 +13,9 @@ for the next 0.5 s and may start its lane change. SUMO's own safety checks are o
 speed before. The oracle's future comes from a copy of the simulation run ahead: the state is
 saved, the simulation runs the horizon with the ego keeping its speed and lane, and the state is loaded back.
 
-Collisions are SUMO's (``--collision.action warn``: recorded, nobody removed). Any error inside
+Collisions are SUMO's (``--collision.action warn``: recorded, nobody removed), bodies overlapping
+(``--collision.mingap-factor 0``: SUMO's default counts a gap below the follower's ``minGap``,
+2.5 m, as a collision). Any error inside
 an episode (SUMO's included) makes it a failed episode with the message; the grid goes on.
 """
 
@@ -247,7 +249,8 @@ class _Loop:
             "--additional-files", str(self.env.workdir / "cl_types.add.xml"), "--begin", "0",
             "--step-length", f"{c.step_length_s:g}", "--lanechange.duration", f"{c.lanechange_duration_s:g}",
             "--seed", str(self.seed), "--no-step-log", "true", "--no-warnings", "true",
-            "--collision.action", "warn", "--collision.check-junctions", "true", "--save-state.rng", "true",
+            "--collision.action", "warn", "--collision.check-junctions", "true", "--collision.mingap-factor", "0",
+            "--save-state.rng", "true",
             "--save-state.precision", "8",
             "--duration-log.disable", "true",
         ]  # fmt: skip
