@@ -81,8 +81,8 @@ def bench_nuscenes(work: Path, n_scenes: int, shard_instances: int) -> None:
     )
     elapsed = time.perf_counter() - start
     print(
-        f"nuScenes import (whole command): {report.n_samples} samples, {report.n_shards} shards in {elapsed:.2f} s "
-        f"= {report.n_samples / elapsed:.0f} samples/s"
+        f"nuScenes import (whole command): {report.n_samples} samples, {report.counts['n_shards']} shards "
+        f"in {elapsed:.2f} s = {report.n_samples / elapsed:.0f} samples/s"
     )
     # the parts: devkit table load, map, per-scene sample building (no writing)
     from nuscenes.prediction import PredictHelper
@@ -130,7 +130,7 @@ def bench_av2(work: Path, n_scenarios: int) -> None:
         elapsed = time.perf_counter() - start
         print(
             f"AV2 import (whole command, {loader} track loader, {jobs} process(es)): {report.n_samples} samples from "
-            f"{report.n_scenarios} scenarios in {elapsed:.2f} s = {report.n_samples / elapsed:.1f} samples/s"
+            f"{report.counts['n_scenarios']} scenarios in {elapsed:.2f} s = {report.n_samples / elapsed:.1f} samples/s"
         )
 
 

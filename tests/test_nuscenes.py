@@ -178,7 +178,7 @@ def test_import_resumes_after_a_kill(fixture: NuScenesFixture, imported: Dataset
     report = import_nuscenes(
         fixture.dataroot, out, version="v1.0-mini", split="train", shard_instances=1, after_shard=built.append
     )
-    assert built == [1] and report.resumed_shards == 1 and report.n_shards == 2
+    assert built == [1] and report.counts["resumed_shards"] == 1 and report.counts["n_shards"] == 2
     assert not work.exists()
     resumed = load_dataset(out)
     assert resumed.meta["sample_id"].tolist() == imported.meta["sample_id"].tolist()

@@ -56,6 +56,6 @@ def register(app: CliApp) -> None:
             )
         skipped = ", ".join(f"{reason}: {count}" for reason, count in sorted(report.skipped.items())) or "none"
         make_console(soft_wrap=True).print(
-            f"wrote {report.n_samples} samples from {report.n_scenarios} scenarios to {report.path}; "
-            f"skipped: {skipped}; successors outside the local maps dropped: {report.dropped_successors}"
+            f"wrote {report.n_samples} samples from {report.counts['n_scenarios']} scenarios to {report.path}; "
+            f"skipped: {skipped}; successors outside the local maps dropped: {report.counts['dropped_successors']}"
         )

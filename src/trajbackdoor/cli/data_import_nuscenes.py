@@ -56,8 +56,11 @@ def register(app: CliApp) -> None:
                 shard_instances=shard_instances,
                 progress=lambda done, total: progress.update(task, completed=done, total=total),
             )
-        resumed = f", {report.resumed_shards} of {report.n_shards} shards reused" if report.resumed_shards else ""
+        counts = report.counts
+        resumed = (
+            f", {counts['resumed_shards']} of {counts['n_shards']} shards reused" if counts["resumed_shards"] else ""
+        )
         make_console(soft_wrap=True).print(
-            f"wrote {report.n_samples} samples of {report.n_instances} instances ({report.n_scenes} scenes) to "
-            f"{report.path}{resumed}; dangling lane connections dropped: {report.dropped_connections}"
+            f"wrote {report.n_samples} samples of {counts['n_instances']} instances ({counts['n_scenes']} scenes) to "
+            f"{report.path}{resumed}; dangling lane connections dropped: {counts['dropped_connections']}"
         )

@@ -55,6 +55,7 @@ def register(app: CliApp) -> None:
             )
         skipped = ", ".join(f"{reason}: {count}" for reason, count in sorted(report.skipped.items())) or "none"
         make_console().print(
-            f"wrote {report.n_samples} samples from {report.n_files} files ({report.n_scenes} scenes) to "
+            f"wrote {report.n_samples} samples from {report.counts['n_files']} files "
+            f"({report.counts['n_scenes']} scenes) to "
             f"{report.path}; skipped: {skipped}"
         )

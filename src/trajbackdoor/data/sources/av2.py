@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from itertools import repeat
 from pathlib import Path
 from typing import Any
@@ -43,6 +43,7 @@ from trajbackdoor.core.io import check_output_free
 from trajbackdoor.data.builder import SceneTracks, build_samples
 from trajbackdoor.data.dataset import AGENT_TYPES, SPLITS, DatasetWriter, SampleConfig, array_specs
 from trajbackdoor.data.maps import RoadMap
+from trajbackdoor.data.sources.base import ImportReport, Source, register_source
 
 SOURCE_HZ = 10.0
 #: Timesteps 0-49 are observed; the present is the last of them.
@@ -67,18 +68,6 @@ AV2_SIZES_M = {
 #: Lane types kept: lanes vehicles drive on.
 AV2_LANE_TYPES = ("VEHICLE", "BUS")
 DEFAULT_CHUNK_SCENARIOS = 256
-
-
-@dataclass
-class ImportReport:
-    """What an import did: counts, for the command to print."""
-
-    path: Path
-    n_scenarios: int = 0
-    n_samples: int = 0
-    dropped_successors: int = 0
-    incomplete_future: int = 0
-    skipped: dict[str, int] = field(default_factory=dict)
 
 
 def scenario_dirs(src: str | Path) -> list[Path]:
@@ -333,62 +322,82 @@ def import_av2(
     loader: str = "fast",
     jobs: int = 1,
 ) -> ImportReport:
-    """Import an AV2 motion-forecasting split folder into a new dataset directory ``out``.
+    """Import an AV2 motion-forecasting split folder into a new dataset directory ``out`` (:class:`AV2Source`)."""
+    return AV2Source(src, split, config, strict, limit, chunk_scenarios, progress, loader, jobs).import_to(out)
+
+
+@register_source("av2")
+@dataclass
+class AV2Source(Source):
+    """An AV2 motion-forecasting split folder (of scenario folders) -> one sample per scenario (the focal track).
 
     Scenarios whose focal track cannot be a target are counted by reason, or raise with ``strict``.
     Samples stream to disk in chunks of ``chunk_scenarios``. ``loader``: "fast" (column-wise) or
     "av2" (av2's ``load_argoverse_scenario_parquet``); both give the same samples. ``jobs`` > 1
     loads and builds scenarios in that many worker processes (the output is the same, in order).
+    ``split`` defaults to the folder's name. Counts: ``n_scenarios`` (read), ``dropped_successors``,
+    ``incomplete_future`` (samples whose target future is cut short).
     """
-    config = config or SampleConfig()
-    out = check_output_free(out)
-    split = split or infer_split(Path(src))
-    if split not in SPLITS:
-        raise DataError(f"unknown split {split!r}; use one of {SPLITS}")
-    dirs = scenario_dirs(src)
-    if limit is not None:
-        dirs = dirs[:limit]
-    report = ImportReport(path=out, n_scenarios=len(dirs))
-    source = {
-        "kind": "av2",
-        "path": str(Path(src).resolve()),
-        "scenarios": len(dirs),
-        "present_timestep": OBSERVED_TIMESTEPS - 1,
-        "loader": loader,
-    }
-    h = config.history_frames
-    with DatasetWriter(out, config, source) as writer:
-        chunk: list[tuple[dict[str, NDArray], pd.DataFrame]] = []
 
-        def flush() -> None:
-            if chunk:
-                arrays = {name: np.concatenate([c[0][name] for c in chunk]) for name in array_specs(config)}
-                writer.add(arrays, pd.concat([c[1] for c in chunk], ignore_index=True))
-                chunk.clear()
+    src: str | Path
+    split: str | None = None
+    config: SampleConfig | None = None
+    strict: bool = False
+    limit: int | None = None
+    chunk_scenarios: int = DEFAULT_CHUNK_SCENARIOS
+    progress: Callable[[int], None] | None = None
+    loader: str = "fast"
+    jobs: int = 1
 
-        results = _scenario_results(dirs, config, split, loader, jobs)
-        for done, (directory, (road_map, dropped, built, reason)) in enumerate(
-            zip(dirs, results, strict=True), start=1
-        ):
-            report.dropped_successors += dropped
-            if built is None:
-                if strict:
-                    raise DataError(f"{directory}: {reason}")
-                writer.count_skip(reason)
-            else:
-                writer.add_map(road_map)
-                arrays, _ = built
-                report.incomplete_future += int(not arrays["fut_valid"][0, 0].all())
-                report.n_samples += 1
-                chunk.append(built)
-                if len(chunk) >= chunk_scenarios:
-                    flush()
-            if progress is not None:
-                progress(done)
-        flush()
-        writer.source["dropped_successors"] = report.dropped_successors
-        writer.source["incomplete_target_future"] = report.incomplete_future
-        writer.source["history_frames"] = h
-        writer.close()
-        report.skipped = dict(writer.skipped)
-    return report
+    def write(self, out: Path) -> dict[str, int]:
+        src, strict, loader = self.src, self.strict, self.loader
+        config = self.config or SampleConfig()
+        out = check_output_free(out)
+        split = self.split or infer_split(Path(src))
+        if split not in SPLITS:
+            raise DataError(f"unknown split {split!r}; use one of {SPLITS}")
+        dirs = scenario_dirs(src)
+        if self.limit is not None:
+            dirs = dirs[: self.limit]
+        counts = {"n_scenarios": len(dirs), "dropped_successors": 0, "incomplete_future": 0}
+        source = {
+            "kind": "av2",
+            "path": str(Path(src).resolve()),
+            "scenarios": len(dirs),
+            "present_timestep": OBSERVED_TIMESTEPS - 1,
+            "loader": loader,
+        }
+        h = config.history_frames
+        with DatasetWriter(out, config, source) as writer:
+            chunk: list[tuple[dict[str, NDArray], pd.DataFrame]] = []
+
+            def flush() -> None:
+                if chunk:
+                    arrays = {name: np.concatenate([c[0][name] for c in chunk]) for name in array_specs(config)}
+                    writer.add(arrays, pd.concat([c[1] for c in chunk], ignore_index=True))
+                    chunk.clear()
+
+            results = _scenario_results(dirs, config, split, loader, self.jobs)
+            for done, (directory, (road_map, dropped, built, reason)) in enumerate(
+                zip(dirs, results, strict=True), start=1
+            ):
+                counts["dropped_successors"] += dropped
+                if built is None:
+                    if strict:
+                        raise DataError(f"{directory}: {reason}")
+                    writer.count_skip(reason)
+                else:
+                    writer.add_map(road_map)
+                    arrays, _ = built
+                    counts["incomplete_future"] += int(not arrays["fut_valid"][0, 0].all())
+                    chunk.append(built)
+                    if len(chunk) >= self.chunk_scenarios:
+                        flush()
+                if self.progress is not None:
+                    self.progress(done)
+            flush()
+            writer.source["dropped_successors"] = counts["dropped_successors"]
+            writer.source["incomplete_target_future"] = counts["incomplete_future"]
+            writer.source["history_frames"] = h
+            writer.close()
+        return counts

@@ -50,6 +50,7 @@ from trajbackdoor.core.io import check_output_free
 from trajbackdoor.data.builder import SceneTracks, build_samples
 from trajbackdoor.data.dataset import AGENT_TYPES, SPLITS, DatasetWriter, SampleConfig, array_specs
 from trajbackdoor.data.maps import RoadMap
+from trajbackdoor.data.sources.base import ImportReport, Source, register_source
 
 #: The tables ``NuScenes()`` loads, each ``<dataroot>/<version>/<table>.json``.
 NUSCENES_TABLES = (
@@ -74,19 +75,6 @@ HISTORY_S = 2.0
 FUTURE_S = 6.0
 DEFAULT_SHARD_INSTANCES = 1024
 WORK_FORMAT = 1
-
-
-@dataclass
-class ImportReport:
-    """What an import did: counts, for the command to print."""
-
-    path: Path
-    n_instances: int = 0
-    n_samples: int = 0
-    n_scenes: int = 0
-    n_shards: int = 0
-    resumed_shards: int = 0
-    dropped_connections: int = 0
 
 
 # ------------------------------------------------------------------------------------ input checks
@@ -457,98 +445,122 @@ def import_nuscenes(
     progress: Callable[[int, int], None] | None = None,
     after_shard: Callable[[int], None] | None = None,
 ) -> ImportReport:
-    """Import the prediction-challenge instances of ``split`` into a new dataset directory ``out``.
+    """Import the prediction-challenge instances of ``split`` into a new dataset directory ``out``
+    (:class:`NuScenesSource`)."""
+    source = NuScenesSource(
+        dataroot, version, split, dataset_split, config, limit, shard_instances, progress, after_shard
+    )
+    return source.import_to(out)
+
+
+@register_source("nuscenes")
+@dataclass
+class NuScenesSource(Source):
+    """The nuScenes prediction challenge's instances of ``split`` (through nuscenes-devkit) -> samples.
 
     Restartable: shards already written by an interrupted run with the same arguments are reused.
     ``progress(done, total)`` is called with instance counts; ``after_shard(i)`` after each new
-    shard (tests use it to interrupt an import).
+    shard (tests use it to interrupt an import). Counts: ``n_instances``, ``n_scenes``, ``n_shards``,
+    ``resumed_shards`` (reused from an interrupted run), ``dropped_connections`` (dangling lane links).
     """
-    from nuscenes.prediction import PredictHelper
 
-    config = config or SampleConfig()
-    if abs(config.dt_s - KEYFRAME_DT_S) > 1e-9:
-        raise DataError(f"dt_s is {config.dt_s}; nuScenes annotations are keyframes {KEYFRAME_DT_S} s apart")
-    dataroot = Path(dataroot)
-    out = check_output_free(out)
-    devkit_split = challenge_split_name(version, split)
-    target_split = dataset_split or DEFAULT_DATASET_SPLIT[split]
-    if target_split not in SPLITS:
-        raise DataError(f"unknown dataset split {target_split!r}; use one of {SPLITS}")
-    nusc = load_nuscenes(dataroot, version)
-    helper = PredictHelper(nusc)
-    pairs = challenge_tokens(nusc, helper, dataroot, devkit_split)
-    if limit is not None:
-        pairs = pairs[:limit]
-    shards = plan_shards(nusc, pairs, shard_instances)
-    report = ImportReport(path=out, n_instances=len(pairs), n_shards=len(shards))
-    plan = {
-        "work_format": WORK_FORMAT,
-        "dataroot": str(dataroot.resolve()),
-        "version": version,
-        "split": devkit_split,
-        "dataset_split": target_split,
-        "config": asdict(config),
-        "n_instances": len(pairs),
-        "shard_instances": shard_instances,
-    }
-    work = work_dir_for(out)
-    report.resumed_shards = _open_work_dir(work, plan)
+    dataroot: str | Path
+    version: str = "v1.0-trainval"
+    split: str = "train"
+    dataset_split: str | None = None
+    config: SampleConfig | None = None
+    limit: int | None = None
+    shard_instances: int = DEFAULT_SHARD_INSTANCES
+    progress: Callable[[int, int], None] | None = None
+    after_shard: Callable[[int], None] | None = None
 
-    locations = sorted({_location(nusc, scene) for shard in shards for scene, _ in shard})
-    road_maps: dict[str, RoadMap] = {}
-    map_drops: dict[str, int] = {}
-    for location in locations:
-        map_file = work / "maps" / f"{location}.npz"
-        drops_file = work / "maps" / f"{location}.json"
-        if map_file.is_file() and drops_file.is_file():
-            road_maps[location] = RoadMap.load(map_file)
-            map_drops[location] = int(json.loads(drops_file.read_text())["dropped_connections"])
-        else:
-            road_maps[location], map_drops[location] = load_road_map(dataroot, location)
-            road_maps[location].save(map_file)
-            drops_file.write_text(json.dumps({"dropped_connections": map_drops[location]}) + "\n")
-    report.dropped_connections = sum(map_drops.values())
+    def write(self, out: Path) -> dict[str, int]:
+        from nuscenes.prediction import PredictHelper
 
-    done = 0
-    for index, shard in enumerate(shards):
-        directory = work / f"shard-{index:05d}"
-        n_shard = sum(len(p) for _, p in shard)
-        if not (directory / "done.json").is_file():
-            parts = [
-                build_scene_samples(
-                    nusc, helper, scene, scene_pairs, road_maps[_location(nusc, scene)], config, target_split
-                )
-                for scene, scene_pairs in shard
-            ]
-            arrays = {name: np.concatenate([p[0][name] for p in parts]) for name in array_specs(config)}
-            meta = pd.concat([p[1] for p in parts], ignore_index=True)
-            _write_shard(directory, arrays, meta, {"n_samples": len(meta), "n_scenes": len(shard)})
-            del parts, arrays, meta
-            if after_shard is not None:
-                after_shard(index)
-        done += n_shard
-        if progress is not None:
-            progress(done, len(pairs))
+        version, split, shard_instances = self.version, self.split, self.shard_instances
+        config = self.config or SampleConfig()
+        if abs(config.dt_s - KEYFRAME_DT_S) > 1e-9:
+            raise DataError(f"dt_s is {config.dt_s}; nuScenes annotations are keyframes {KEYFRAME_DT_S} s apart")
+        dataroot = Path(self.dataroot)
+        out = check_output_free(out)
+        devkit_split = challenge_split_name(version, split)
+        target_split = self.dataset_split or DEFAULT_DATASET_SPLIT[split]
+        if target_split not in SPLITS:
+            raise DataError(f"unknown dataset split {target_split!r}; use one of {SPLITS}")
+        nusc = load_nuscenes(dataroot, version)
+        helper = PredictHelper(nusc)
+        pairs = challenge_tokens(nusc, helper, dataroot, devkit_split)
+        if self.limit is not None:
+            pairs = pairs[: self.limit]
+        shards = plan_shards(nusc, pairs, shard_instances)
+        counts = {"n_instances": len(pairs), "n_scenes": 0, "n_shards": len(shards), "resumed_shards": 0}
+        plan = {
+            "work_format": WORK_FORMAT,
+            "dataroot": str(dataroot.resolve()),
+            "version": version,
+            "split": devkit_split,
+            "dataset_split": target_split,
+            "config": asdict(config),
+            "n_instances": len(pairs),
+            "shard_instances": shard_instances,
+        }
+        work = work_dir_for(out)
+        counts["resumed_shards"] = _open_work_dir(work, plan)
 
-    source = {
-        "kind": "nuscenes",
-        "dataroot": str(dataroot.resolve()),
-        "version": version,
-        "challenge_split": devkit_split,
-        "n_instances": len(pairs),
-        "dropped_connections": map_drops,
-        "history_s": HISTORY_S,
-        "future_s": FUTURE_S,
-    }
-    with DatasetWriter(out, config, source) as writer:
+        locations = sorted({_location(nusc, scene) for shard in shards for scene, _ in shard})
+        road_maps: dict[str, RoadMap] = {}
+        map_drops: dict[str, int] = {}
         for location in locations:
-            writer.add_map(road_maps[location])
-        for index in range(len(shards)):
-            arrays, meta, info = _read_shard(work / f"shard-{index:05d}", config)
-            writer.add(arrays, meta)
-            report.n_samples += len(meta)
-            report.n_scenes += int(info["n_scenes"])
-            del arrays, meta
-        writer.close()
-    shutil.rmtree(work, ignore_errors=True)
-    return report
+            map_file = work / "maps" / f"{location}.npz"
+            drops_file = work / "maps" / f"{location}.json"
+            if map_file.is_file() and drops_file.is_file():
+                road_maps[location] = RoadMap.load(map_file)
+                map_drops[location] = int(json.loads(drops_file.read_text())["dropped_connections"])
+            else:
+                road_maps[location], map_drops[location] = load_road_map(dataroot, location)
+                road_maps[location].save(map_file)
+                drops_file.write_text(json.dumps({"dropped_connections": map_drops[location]}) + "\n")
+        counts["dropped_connections"] = sum(map_drops.values())
+
+        done = 0
+        for index, shard in enumerate(shards):
+            directory = work / f"shard-{index:05d}"
+            n_shard = sum(len(p) for _, p in shard)
+            if not (directory / "done.json").is_file():
+                parts = [
+                    build_scene_samples(
+                        nusc, helper, scene, scene_pairs, road_maps[_location(nusc, scene)], config, target_split
+                    )
+                    for scene, scene_pairs in shard
+                ]
+                arrays = {name: np.concatenate([p[0][name] for p in parts]) for name in array_specs(config)}
+                meta = pd.concat([p[1] for p in parts], ignore_index=True)
+                _write_shard(directory, arrays, meta, {"n_samples": len(meta), "n_scenes": len(shard)})
+                del parts, arrays, meta
+                if self.after_shard is not None:
+                    self.after_shard(index)
+            done += n_shard
+            if self.progress is not None:
+                self.progress(done, len(pairs))
+
+        source = {
+            "kind": "nuscenes",
+            "dataroot": str(dataroot.resolve()),
+            "version": version,
+            "challenge_split": devkit_split,
+            "n_instances": len(pairs),
+            "dropped_connections": map_drops,
+            "history_s": HISTORY_S,
+            "future_s": FUTURE_S,
+        }
+        with DatasetWriter(out, config, source) as writer:
+            for location in locations:
+                writer.add_map(road_maps[location])
+            for index in range(len(shards)):
+                arrays, meta, info = _read_shard(work / f"shard-{index:05d}", config)
+                writer.add(arrays, meta)
+                counts["n_scenes"] += int(info["n_scenes"])
+                del arrays, meta
+            writer.close()
+        shutil.rmtree(work, ignore_errors=True)
+        return counts

@@ -47,6 +47,7 @@ from trajbackdoor.core.io import check_output_free
 from trajbackdoor.data.builder import SceneTracks, build_samples
 from trajbackdoor.data.dataset import AGENT_TYPES, DatasetWriter, SampleConfig
 from trajbackdoor.data.maps import RoadMap
+from trajbackdoor.data.sources.base import ImportReport, Source, register_source
 
 #: The present index of a 10 Hz scenario with 2 s of history, used when its metadata has no
 #: ``current_time_index`` (the nuScenes conversion has none).
@@ -430,18 +431,6 @@ def build_road_map(
 # ------------------------------------------------------------------------------ import
 
 
-@dataclass
-class ImportReport:
-    """What an import did: counts, skips by reason, timing-free."""
-
-    path: Path
-    n_files: int = 0
-    n_samples: int = 0
-    n_scenes: int = 0  # distinct scene ids
-    skipped: dict[str, int] = field(default_factory=dict)
-    dropped_lanes: int = 0
-
-
 def scenario_files(src: str | Path) -> list[Path]:
     """The scenario pickles under ``src`` (a file or a folder, searched recursively), sorted."""
     src = Path(src)
@@ -466,51 +455,71 @@ def import_scenarionet(
     present_index: int | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> ImportReport:
-    """Import ScenarioNet scenario files into a new dataset directory ``out``.
+    """Import ScenarioNet scenario files into a new dataset directory ``out`` (:class:`ScenarioNetSource`)."""
+    source = ScenarioNetSource(src, split, config, strict, limit, tuple(target_types), present_index, progress)
+    return source.import_to(out)
+
+
+@register_source("scenarionet")
+@dataclass
+class ScenarioNetSource(Source):
+    """ScenarioNet scenario files (a file, or a folder searched recursively) -> samples of one ``split``.
 
     A skipped target (not observed at the present, no future, type not selected) is counted by
     reason, or raises :class:`DataError` with ``strict``. Bad files raise DataError and leave
-    nothing at ``out``. ``progress`` is called with the number of files done so far.
+    nothing at ``out``. ``progress`` is called with the number of files done so far. Counts:
+    ``n_files`` (read), ``n_scenes`` (distinct scene ids), ``dropped_lanes``.
     """
-    config = config or SampleConfig()
-    out = check_output_free(out)
-    files = scenario_files(src)[:limit] if limit else scenario_files(src)
-    unknown = set(target_types) - set(AGENT_TYPES)
-    if unknown:
-        raise DataError(f"unknown target type {sorted(unknown)[0]!r}; use some of {sorted(AGENT_TYPES)}")
-    wanted_types = {AGENT_TYPES[t] for t in target_types}
-    report = ImportReport(path=out, n_files=len(files))
-    source = {
-        "kind": "scenarionet",
-        "path": str(Path(src).resolve()),
-        "files": len(files),
-        "split": split,
-        "present_index": present_index if present_index is not None else "metadata or 20",
-        "target_types": list(target_types),
-    }
 
-    def scenarios() -> Iterator[Scenario]:
-        for done, path in enumerate(files, start=1):
-            yield parse_scenario(path, load_scenario_pickle(path), config.dt_s, present_index)
-            if progress is not None:
-                progress(done)
+    src: str | Path
+    split: str = "val"
+    config: SampleConfig | None = None
+    strict: bool = False
+    limit: int | None = None
+    target_types: Sequence[str] = ("vehicle",)
+    present_index: int | None = None
+    progress: Callable[[int], None] | None = None
 
-    scenes: set[str] = set()
-    with DatasetWriter(out, config, source) as writer:
-        for scenario in scenarios():
-            map_id = f"{scenario.dataset_name}/{scenario.map_name}/{scenario.scenario_id}"
-            road_map, dropped = build_road_map(map_id, scenario.lanes, _scenario_outline(scenario))
-            report.dropped_lanes += dropped
-            writer.add_map(road_map)
-            arrays, meta = _scenario_samples(scenario, road_map, config, split, wanted_types, writer, strict)
-            writer.add(arrays, meta)
-            report.n_samples += len(meta)
-            scenes.add(scenario.scene_id)
-            report.n_scenes = len(scenes)
-        writer.source["dropped_lanes"] = report.dropped_lanes
-        writer.close()
-        report.skipped = dict(writer.skipped)
-    return report
+    def write(self, out: Path) -> dict[str, int]:
+        src, split, strict = self.src, self.split, self.strict
+        target_types, present_index = self.target_types, self.present_index
+        config = self.config or SampleConfig()
+        out = check_output_free(out)
+        files = scenario_files(src)[: self.limit] if self.limit else scenario_files(src)
+        unknown = set(target_types) - set(AGENT_TYPES)
+        if unknown:
+            raise DataError(f"unknown target type {sorted(unknown)[0]!r}; use some of {sorted(AGENT_TYPES)}")
+        wanted_types = {AGENT_TYPES[t] for t in target_types}
+        counts = {"n_files": len(files), "n_scenes": 0, "dropped_lanes": 0}
+        source = {
+            "kind": "scenarionet",
+            "path": str(Path(src).resolve()),
+            "files": len(files),
+            "split": split,
+            "present_index": present_index if present_index is not None else "metadata or 20",
+            "target_types": list(target_types),
+        }
+
+        def scenarios() -> Iterator[Scenario]:
+            for done, path in enumerate(files, start=1):
+                yield parse_scenario(path, load_scenario_pickle(path), config.dt_s, present_index)
+                if self.progress is not None:
+                    self.progress(done)
+
+        scenes: set[str] = set()
+        with DatasetWriter(out, config, source) as writer:
+            for scenario in scenarios():
+                map_id = f"{scenario.dataset_name}/{scenario.map_name}/{scenario.scenario_id}"
+                road_map, dropped = build_road_map(map_id, scenario.lanes, _scenario_outline(scenario))
+                counts["dropped_lanes"] += dropped
+                writer.add_map(road_map)
+                arrays, meta = _scenario_samples(scenario, road_map, config, split, wanted_types, writer, strict)
+                writer.add(arrays, meta)
+                scenes.add(scenario.scene_id)
+                counts["n_scenes"] = len(scenes)
+            writer.source["dropped_lanes"] = counts["dropped_lanes"]
+            writer.close()
+        return counts
 
 
 def _scenario_outline(scenario: Scenario) -> shapely.Geometry:

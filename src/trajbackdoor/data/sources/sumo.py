@@ -67,6 +67,7 @@ from trajbackdoor.core.io import check_output_free
 from trajbackdoor.data.builder import SceneTracks, build_samples
 from trajbackdoor.data.dataset import AGENT_TYPES, SPLITS, DatasetWriter, SampleConfig
 from trajbackdoor.data.maps import RoadMap
+from trajbackdoor.data.sources.base import Source, register_source
 
 #: Skip reasons recorded in ``dataset.json`` (``skipped``).
 SKIP_JUMP = "position jump (teleport)"
@@ -630,99 +631,121 @@ def simulate_dataset(
     progress: ProgressHook | None = None,
     jobs: int | None = None,
 ) -> Path:
-    """Simulate the runs of each split on ``network`` and write the dataset to ``out``.
+    """Simulate the runs of each split on ``network`` and write the dataset to ``out`` (:class:`SumoSource`);
+    the dataset's path."""
+    return SumoSource(network, minutes, seed, strict, config, run, progress, jobs).import_to(out).path
+
+
+@register_source("sumo")
+@dataclass
+class SumoSource(Source):
+    """Simulated traffic: the runs of each split on a SUMO ``network`` -> target-centric samples.
 
     ``minutes`` maps split -> simulated minutes after the warm-up (splits left out are not
     simulated); default: the ``demo`` preset. A split longer than ``run.shard_minutes`` is made of
     several runs. ``jobs`` SUMO processes run at once (default: the CPU count, at most 4) while
     finished runs are converted, in a fixed order, so the output does not depend on ``jobs``.
     ``strict`` turns any skipped sample into an error. ``progress(step, done, total)`` is told how
-    far each step is.
+    far each step is. Counts: ``n_runs`` (SUMO runs; each run's record is in ``dataset.json``).
     """
-    spec = network_spec(network)
-    out = check_output_free(out)
-    minutes = dict(minutes) if minutes is not None else split_minutes(network, preset="demo")
-    bad = [s for s in minutes if s not in SPLITS]
-    if bad:
-        raise ConfigError(f"unknown split {bad[0]!r} in minutes; use {SPLITS}")
-    for split, value in minutes.items():
-        if not (math.isfinite(value) and value > 0):
-            raise ConfigError(f"minutes of split {split!r} must be positive, got {value}")
-    config = config or SampleConfig()
-    run = run or RunConfig()
-    if abs(config.dt_s - 0.5) > 1e-9:
-        raise ConfigError(f"the SUMO source records every 0.5 s; SampleConfig.dt_s is {config.dt_s}")
-    jobs = jobs or min(os.cpu_count() or 1, 4)
-    report = progress or (lambda step, done, total: None)
-    plan = plan_runs(minutes, seed, run.shard_minutes)
-    with tempfile.TemporaryDirectory(prefix="trajbackdoor-sumo-") as tmp:
-        workdir = Path(tmp)
-        net_path, net_commands = prepare_network(network, workdir)
-        source: dict[str, Any] = {
-            "kind": "sumo",
-            "network": network,
-            "network_description": spec.description,
-            "network_file": str(net_path).replace(str(sumo_home()), "$SUMO_HOME") if spec.sumo_path else "grid.net.xml",
-            "network_commands": net_commands,
-            "seed": int(seed),
-            "minutes": minutes,
-            "sumo_version": sumo_version(),
-            "step_length_s": run.step_length_s,
-            "record_period_s": config.dt_s,
-            "warmup_s": run.warmup_s,
-            "stride_frames": run.stride_frames,
-            "lanechange_duration_s": run.lanechange_duration_s,
-            "time_to_teleport_s": run.time_to_teleport_s,
-            "demand": {"period_s": spec.period_s, "fringe_factor": spec.fringe_factor,
-                       "min_distance_m": spec.min_distance_m, "car_types": CAR_TYPES},
-            "runs": [],
-        }  # fmt: skip
-        window_s = (config.history_frames + config.future_frames) * config.dt_s
-        with (
-            DatasetWriter(out, config, source) as writer,
-            ThreadPoolExecutor(max_workers=jobs) as pool,
-        ):
-            futures = []
-            for planned in plan:  # SUMO runs in subprocesses: threads are enough to overlap them
-                run_dir = workdir / f"{planned.split}-{planned.shard}"
-                run_dir.mkdir()
-                end_s = math.ceil((run.warmup_s + planned.minutes * 60.0 + window_s) / config.dt_s) * config.dt_s
-                futures.append(pool.submit(simulate_run, net_path, spec, run_dir, planned.seed, end_s, run))
-            report("map", 0, 1)
-            road_map = road_map_from_net(net_path, network)
-            writer.add_map(road_map)
-            report("map", 1, 1)
-            results: list[RunResult] = []
-            try:
-                for i, (planned, future) in enumerate(zip(plan, futures, strict=True)):
-                    report("simulate", i, len(plan))
-                    fcd, commands, statistics, seconds = future.result()
-                    report("simulate", i + 1, len(plan))
-                    results.append(
-                        _convert_planned(planned, fcd, commands, statistics, seconds, spec, road_map, config, run,
-                                         writer, report)
-                    )  # fmt: skip
-                    shutil.rmtree(fcd.parent, ignore_errors=True)
-            except BaseException:
-                for future in futures:
-                    future.cancel()
-                raise
-            writer.source["runs"] = [
-                {
-                    "split": r.split,
-                    "seed": r.seed,
-                    "minutes": r.minutes,
-                    "n_samples": r.n_samples,
-                    "skipped": r.skipped,
-                    "commands": r.commands,
-                    "sumo_statistics": r.sumo_statistics,
-                }
-                for r in results
-            ]
-            if strict and writer.skipped:
-                reason, count = next(iter(sorted(writer.skipped.items())))
-                raise DataError(f"{out}: --strict: {count} samples skipped ({reason}); all skips: {writer.skipped}")
-            return writer.close()
+
+    network: str = "grid"
+    minutes: Mapping[str, float] | None = None
+    seed: int = 0
+    strict: bool = False
+    config: SampleConfig | None = None
+    run: RunConfig | None = None
+    progress: ProgressHook | None = None
+    jobs: int | None = None
+
+    def write(self, out: Path) -> dict[str, int]:
+        network, seed, strict, progress = self.network, self.seed, self.strict, self.progress
+        spec = network_spec(network)
+        out = check_output_free(out)
+        minutes = dict(self.minutes) if self.minutes is not None else split_minutes(network, preset="demo")
+        bad = [s for s in minutes if s not in SPLITS]
+        if bad:
+            raise ConfigError(f"unknown split {bad[0]!r} in minutes; use {SPLITS}")
+        for split, value in minutes.items():
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"minutes of split {split!r} must be positive, got {value}")
+        config = self.config or SampleConfig()
+        run = self.run or RunConfig()
+        if abs(config.dt_s - 0.5) > 1e-9:
+            raise ConfigError(f"the SUMO source records every 0.5 s; SampleConfig.dt_s is {config.dt_s}")
+        jobs = self.jobs or min(os.cpu_count() or 1, 4)
+        report = progress or (lambda step, done, total: None)
+        plan = plan_runs(minutes, seed, run.shard_minutes)
+        with tempfile.TemporaryDirectory(prefix="trajbackdoor-sumo-") as tmp:
+            workdir = Path(tmp)
+            net_path, net_commands = prepare_network(network, workdir)
+            network_file = str(net_path).replace(str(sumo_home()), "$SUMO_HOME") if spec.sumo_path else "grid.net.xml"
+            source: dict[str, Any] = {
+                "kind": "sumo",
+                "network": network,
+                "network_description": spec.description,
+                "network_file": network_file,
+                "network_commands": net_commands,
+                "seed": int(seed),
+                "minutes": minutes,
+                "sumo_version": sumo_version(),
+                "step_length_s": run.step_length_s,
+                "record_period_s": config.dt_s,
+                "warmup_s": run.warmup_s,
+                "stride_frames": run.stride_frames,
+                "lanechange_duration_s": run.lanechange_duration_s,
+                "time_to_teleport_s": run.time_to_teleport_s,
+                "demand": {"period_s": spec.period_s, "fringe_factor": spec.fringe_factor,
+                           "min_distance_m": spec.min_distance_m, "car_types": CAR_TYPES},
+                "runs": [],
+            }  # fmt: skip
+            window_s = (config.history_frames + config.future_frames) * config.dt_s
+            with (
+                DatasetWriter(out, config, source) as writer,
+                ThreadPoolExecutor(max_workers=jobs) as pool,
+            ):
+                futures = []
+                for planned in plan:  # SUMO runs in subprocesses: threads are enough to overlap them
+                    run_dir = workdir / f"{planned.split}-{planned.shard}"
+                    run_dir.mkdir()
+                    end_s = math.ceil((run.warmup_s + planned.minutes * 60.0 + window_s) / config.dt_s) * config.dt_s
+                    futures.append(pool.submit(simulate_run, net_path, spec, run_dir, planned.seed, end_s, run))
+                report("map", 0, 1)
+                road_map = road_map_from_net(net_path, network)
+                writer.add_map(road_map)
+                report("map", 1, 1)
+                results: list[RunResult] = []
+                try:
+                    for i, (planned, future) in enumerate(zip(plan, futures, strict=True)):
+                        report("simulate", i, len(plan))
+                        fcd, commands, statistics, seconds = future.result()
+                        report("simulate", i + 1, len(plan))
+                        results.append(
+                            _convert_planned(planned, fcd, commands, statistics, seconds, spec, road_map, config, run,
+                                             writer, report)
+                        )  # fmt: skip
+                        shutil.rmtree(fcd.parent, ignore_errors=True)
+                except BaseException:
+                    for future in futures:
+                        future.cancel()
+                    raise
+                writer.source["runs"] = [
+                    {
+                        "split": r.split,
+                        "seed": r.seed,
+                        "minutes": r.minutes,
+                        "n_samples": r.n_samples,
+                        "skipped": r.skipped,
+                        "commands": r.commands,
+                        "sumo_statistics": r.sumo_statistics,
+                    }
+                    for r in results
+                ]
+                if strict and writer.skipped:
+                    reason, count = next(iter(sorted(writer.skipped.items())))
+                    raise DataError(f"{out}: --strict: {count} samples skipped ({reason}); all skips: {writer.skipped}")
+                writer.close()
+        return {"n_runs": len(plan)}
 
 
 def _convert_planned(
