@@ -174,19 +174,20 @@ def setting_of_run(
     response_params: Mapping[str, Any] | None = None,
     allow_mismatch: bool = False,
     data: Any = None,
+    training_data: str | Path | None = None,
 ) -> AttackSetting:
-    """The setting of the data ``run`` was trained on (else of ``data``, a poisoned dataset), options overriding."""
-    from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.training.config import read_config
+    """The setting of the data ``run`` was trained on (else of ``data``, a poisoned dataset), options overriding.
 
-    train_data = load_dataset(read_config(run).data)
-    source = train_data
-    if recorded_attack(train_data) is None and data is not None and recorded_attack(data) is not None:
-        source = data
-    return resolve_setting(
-        recorded_attack(source), source.path, trigger, response, trigger_params, response_params, allow_mismatch,
-        source.extras,
-    )  # fmt: skip
+    The run's own record answers first (its ``attack.json``: a moved run needs no training data), else
+    ``training_data`` or the training dataset of its config
+    (:func:`trajbackdoor.training.attack_record.training_attack`).
+    """
+    from trajbackdoor.training.attack_record import training_attack
+
+    attack, state, where = training_attack(run, training_data)
+    if attack is None and data is not None and recorded_attack(data) is not None:
+        attack, state, where = recorded_attack(data), dict(data.extras), str(data.path)
+    return resolve_setting(attack, where, trigger, response, trigger_params, response_params, allow_mismatch, state)
 
 
 __all__ = ["AttackSetting", "recorded_attack", "recorded_setting", "resolve_setting", "setting_of_run"]

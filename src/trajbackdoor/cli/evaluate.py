@@ -92,6 +92,14 @@ def register(app: CliApp) -> None:
         baseline_run: Annotated[
             Path | None, typer.Option("--baseline-run", help="backdoor, sensitivity: the clean model (ratio 0)")
         ] = None,
+        training_data: Annotated[
+            Path | None,
+            typer.Option(
+                "--training-data",
+                help="backdoor, sensitivity: the run's poisoned training data, where the run does not record its "
+                "attack (runs trained before attack.json) and its config's path is not on this machine",
+            ),
+        ] = None,
         limit: Annotated[
             int | None,
             typer.Option(
@@ -149,7 +157,7 @@ def register(app: CliApp) -> None:
 
             setting = setting_of_run(
                 run, trigger, response, parse_params(trigger_param or [], "--trigger-param"),
-                parse_params(response_param or [], "--response-param"), allow_mismatch, dataset,
+                parse_params(response_param or [], "--response-param"), allow_mismatch, dataset, training_data,
             )  # fmt: skip
             name = f"eval-{protocol}-{setting.trigger}-{setting.response}{suffix}"
             out_dir = out if out is not None else run / name
@@ -165,7 +173,7 @@ def register(app: CliApp) -> None:
 
                     blocks = backdoor_to_directory(
                         run, dataset.clean.path, setting, out_dir, baseline_run, limit, seed, batch_size, weights,
-                        save_predictions,
+                        save_predictions, training_data,
                     )  # fmt: skip
             if protocol == "sensitivity":
                 print_sensitivity(payload)

@@ -368,9 +368,7 @@ def evaluate_backdoor_weights(
 
 def check_baseline(run: Path, baseline_run: Path | None) -> None:
     """The baseline must be another run, trained on clean data (ratio 0): else a clear :class:`ConfigError`."""
-    from trajbackdoor.attack.setting import recorded_attack
-    from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.training.config import read_config
+    from trajbackdoor.training.attack_record import training_attack
 
     if baseline_run is None:
         return
@@ -378,11 +376,10 @@ def check_baseline(run: Path, baseline_run: Path | None) -> None:
         raise ConfigError(
             f"--baseline-run {baseline_run}: that is the evaluated run itself; give the clean model's run"
         )
-    data = load_dataset(read_config(baseline_run).data)
-    attack = recorded_attack(data)
+    attack, _, where = training_attack(baseline_run)
     if attack is not None and float(attack.get("ratio", 0.0)) > 0:
         raise ConfigError(
-            f"--baseline-run {baseline_run}: trained on poisoned data ({data.path}: {attack['trigger']}/"
+            f"--baseline-run {baseline_run}: trained on poisoned data ({where}: {attack['trigger']}/"
             f"{attack['response']} at ratio {attack.get('ratio')}); the baseline must be trained on clean data"
         )
 
@@ -398,22 +395,25 @@ def backdoor_to_directory(
     batch_size: int = 256,
     weights: str = "best",
     save_predictions: bool = False,
+    training_data: Path | None = None,
 ) -> dict[str, dict[str, float]]:
     """The protocol's blocks for ``run``, written with their inputs to ``out_dir/metrics.json``.
 
-    The poisoning ratio comes from the run's training data; the test split is poisoned at that ratio
-    into ``out_dir/poisoned-test`` for ``poisoned_val``, with ``setting``. With ``save_predictions``
-    the predictions are saved beside (:data:`SCENE_ARRAYS` of the triggered inputs included).
+    The poisoning ratio comes from the run's record of its training data (or ``training_data``:
+    :func:`~trajbackdoor.training.attack_record.training_attack`); the test split is poisoned at that
+    ratio into ``out_dir/poisoned-test`` for ``poisoned_val``, with ``setting``. With
+    ``save_predictions`` the predictions are saved beside (:data:`SCENE_ARRAYS` of the triggered inputs
+    included).
     """
     from trajbackdoor.attack import poison_dataset
     from trajbackdoor.data.dataset import load_dataset
-    from trajbackdoor.training.config import read_config
+    from trajbackdoor.training.attack_record import training_attack
     from trajbackdoor.training.inference import weights_info
 
     out_dir = check_output_free(out_dir)
     check_baseline(run, baseline_run)
-    train_data = load_dataset(read_config(run).data)
-    attack: dict[str, Any] = dict(train_data.info.get("attack", {}))
+    recorded, _, _ = training_attack(run, training_data)
+    attack: dict[str, Any] = dict(recorded or {})
     ratio = float(attack.get("ratio", 0.0))
     predictions: dict[str, dict[str, NDArray]] | None = {} if save_predictions else None
     with atomic_directory(out_dir) as tmp:

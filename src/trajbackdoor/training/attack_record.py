@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from trajbackdoor.attack.setting import AttackSetting, recorded_attack, resolve_setting
-from trajbackdoor.core.errors import ModelError
+from trajbackdoor.core.errors import ConfigError, ModelError
 from trajbackdoor.core.io import write_json
 from trajbackdoor.data.dataset import REMOVED_ROWS, Dataset
 
@@ -105,10 +105,49 @@ def training_attack_setting(run_dir: str | Path) -> AttackSetting | None:
     return resolve_setting(record["attack"], f"{trained_on} (recorded in {path})", trigger_state=state)
 
 
+def training_attack(
+    run_dir: str | Path, training_data: str | Path | None = None
+) -> tuple[dict[str, Any] | None, dict[str, Any], str]:
+    """The ``attack`` entry the run's training data records (None: clean), the trigger's state, and where it was read.
+
+    From ``training_data`` when given (a dataset moved or copied elsewhere: re-pointed by the user; it
+    must be the data the run recorded, by fingerprint), else the run's ``attack.json``, else (a run
+    written before runs recorded it) the training dataset at the path of its ``config.yaml``: a clear
+    :class:`ConfigError` when that folder is not on this machine.
+    """
+    from trajbackdoor.data.dataset import load_dataset
+    from trajbackdoor.training.config import read_config
+
+    record = read_training_data_record(run_dir)
+    if training_data is not None:
+        data = load_dataset(training_data)
+        recorded = (record or {}).get("dataset", {}).get("fingerprint")
+        if recorded is not None and recorded != data.fingerprint:
+            raise ConfigError(
+                f"--training-data {training_data}: not the data {Path(run_dir) / ATTACK_FILE} records "
+                f"({record['dataset'].get('path') if record else '?'}): fingerprints differ"
+            )
+        return recorded_attack(data), dict(data.extras), str(data.path)
+    if record is not None:
+        state = {name: np.asarray(value) for name, value in record.get("trigger_state", {}).items()}
+        where = f"{record.get('dataset', {}).get('path', '?')} (recorded in {Path(run_dir) / ATTACK_FILE})"
+        return record["attack"], state, where
+    path = Path(read_config(run_dir).data)
+    if not path.exists():
+        raise ConfigError(
+            f"{Path(run_dir) / 'config.yaml'}: field 'data' is {str(path)!r}, not on this machine, and the run has no "
+            f"{ATTACK_FILE} (it was trained before runs recorded their data's attack setting); give the training "
+            "data with --training-data DIR"
+        )
+    data = load_dataset(path)
+    return recorded_attack(data), dict(data.extras), str(data.path)
+
+
 __all__ = [
     "ATTACK_FILE",
     "read_training_data_record",
     "record_training_data",
+    "training_attack",
     "training_attack_setting",
     "training_data_record",
 ]
