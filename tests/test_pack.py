@@ -192,3 +192,25 @@ def test_the_pack_command_guards_the_size_and_parses_the_weights(
     with pytest.raises(SystemExit) as bad:
         main([*pack, "--out", str(tmp_path / "c"), "--no-size-limit", "--weights", "x"])
     assert bad.value.code == 2 and "unknown weights x" in capsys.readouterr().err
+
+
+def test_a_training_packed_without_its_record_gets_it_from_its_data_node(
+    tmp_path: Path, brake_grid: tuple[Path, GridSummary]
+) -> None:
+    """Trainings of grids run before runs recorded their data get ``attack.json`` while the datasets are still here."""
+    from trajbackdoor.training.attack_record import ATTACK_FILE, training_attack_setting
+
+    original, _ = brake_grid
+    copy = tmp_path / "old-style"
+    shutil.copytree(original, copy)
+    trainings = sorted((copy / CACHE_DIR / "train").glob(f"*/run/{ATTACK_FILE}"))
+    assert trainings  # the grid's own trainings recorded it at train time ...
+    for record in trainings:
+        record.unlink()  # ... runs of older grids did not
+    summary = pack_results(copy, tmp_path / "packed")
+    assert summary.recorded_attacks == len(trainings)
+    packed_runs = sorted((tmp_path / "packed" / CACHE_DIR / "train").glob("*/run"))
+    settings = [training_attack_setting(run) for run in packed_runs]
+    poisoned = [s for s in settings if s is not None]
+    assert poisoned and all((s.trigger, s.response) == ("composite", "brake") for s in poisoned)
+    assert len(settings) - len(poisoned) == 1  # the clean model: trained on clean data

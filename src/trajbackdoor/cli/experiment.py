@@ -142,7 +142,8 @@ def register(app: CliApp) -> None:
             f"packed {summary.runs} finished runs, {nodes}, {summary.partials} trainings in progress into {out} "
             f"({summary.bytes / 1e6:.1f} MB, largest file {largest / 1e6:.2f} MB {largest_name}; "
             f"{summary.dropped_weights} weight files left out, {summary.dropped_bytes / 1e6:.1f} MB; "
-            f"{summary.skipped_rebuilt} datasets left to be rebuilt)",
+            f"{summary.skipped_rebuilt} datasets left to be rebuilt; {summary.recorded_attacks} trainings given the "
+            "record of their training data)",
             highlight=False,
         )
 

@@ -75,6 +75,8 @@ class PackSummary:
     dropped_bytes: int = 0
     #: the largest file packed (bytes) and its path relative to ``out``
     largest_file: tuple[int, str] = (0, "")
+    #: packed trainings given the record of their training data they lacked (``run/attack.json``)
+    recorded_attacks: int = 0
 
 
 def _files(source: Path, skip: frozenset[str] = frozenset()) -> list[Path]:
@@ -222,9 +224,33 @@ def pack_results(
                 "why": "left out by `experiment pack` (--weights, --drop-large-weights); the original folder has them",
             }
             (tmp / node / PACKED_FILE).write_text(json.dumps(record, indent=2) + "\n")
+        summary.recorded_attacks = _record_training_data(cache, tmp / CACHE_DIR)
     summary.bytes = sum(size for size, _ in sizes)
     summary.largest_file = max(sizes, default=(0, ""))
     return summary
+
+
+def _record_training_data(cache: Path, packed_cache: Path) -> int:
+    """Give each packed training without ``run/attack.json`` (trained before runs recorded it) one, from its data node.
+
+    Why at pack time: the pack leaves the datasets out, and a packed model is then evaluated on another
+    machine from its own record (:mod:`trajbackdoor.training.attack_record`); here the data node is still
+    on disk. A training whose data node is gone keeps going without (``evaluate --training-data``).
+    """
+    from trajbackdoor.data.dataset import load_dataset
+    from trajbackdoor.training.attack_record import ATTACK_FILE, record_training_data
+
+    recorded = 0
+    for node_file in sorted((packed_cache / "train").glob(f"*/{NODE_FILE}")):
+        run = node_file.parent / "run"
+        if not run.is_dir() or (run / ATTACK_FILE).exists():
+            continue
+        dep = json.loads(node_file.read_text()).get("deps", {}).get("data", {})
+        data = cache / str(dep.get("kind")) / str(dep.get("key")) / "dataset"
+        if (data / "dataset.json").exists():
+            record_training_data(run, load_dataset(data))
+            recorded += 1
+    return recorded
 
 
 #: node kind -> its training dependencies -> the weights it reads of them (see :func:`require_packed_inputs`)
