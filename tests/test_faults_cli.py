@@ -134,6 +134,7 @@ def _training_grandchild(pid: int) -> list[int]:
     return found
 
 
+@pytest.mark.slow  # a tiny grid up to its first training node (about a minute on 2 busy cores)
 def test_sigterm_to_a_grid_stops_every_worker_and_leaves_resumable_state(tmp_path: Path) -> None:
     out = tmp_path / "results"
     args = ["experiment", "run", "demo", "--scale", "tiny", "--out", str(out), "--jobs", "2"]
@@ -153,6 +154,27 @@ def test_sigterm_to_a_grid_stops_every_worker_and_leaves_resumable_state(tmp_pat
     assert process.returncode == 143, stderr
     assert "terminated" in stderr and "Traceback" not in stderr
     assert list((out / "_cache" / "train").glob(".*.partial"))  # the training resumes from there
+
+
+@pytest.mark.slow  # a tiny grid up to its first training node (about a minute on 2 busy cores)
+def test_sigkill_to_a_grid_still_leaves_no_worker(tmp_path: Path) -> None:
+    """SIGKILL cannot be caught: the workers and their training processes end with their parent by themselves."""
+    out = tmp_path / "results"
+    args = ["experiment", "run", "demo", "--scale", "tiny", "--out", str(out), "--jobs", "2"]
+    with _started(args) as process:
+        partials = out / "_cache" / "train"
+        started = lambda: bool(_training_grandchild(process.pid)) and any(partials.glob(".*.partial/run/config.yaml"))  # noqa: E731
+        _wait_for(started, process, "a training node", timeout_s=180)
+        tree = descendants(process.pid)
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while any(alive(pid) for pid in tree) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        left = [pid for pid in tree if alive(pid)]
+        for pid in left:  # do not leave them to the machine
+            os.kill(pid, signal.SIGKILL)
+    assert not left, f"processes left running: {left}"
 
 
 def test_sigterm_during_train_exits_143_and_leaves_a_resumable_run(tmp_path: Path) -> None:

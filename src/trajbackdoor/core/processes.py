@@ -93,6 +93,22 @@ def _stop(signum: int, frame: FrameType | None) -> None:
     raise KeyboardInterrupt
 
 
+def die_with_parent(parent_pid: int | None = None) -> None:
+    """Ask the kernel to SIGTERM this process when its parent ends (Linux ``PR_SET_PDEATHSIG``), however the
+    parent ends: a worker must not outlive a grid killed with SIGKILL. ``parent_pid``: the parent expected
+    (if it is already gone, this process ends now). A no-op where the call is not available.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if parent_pid is not None and os.getppid() != parent_pid:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def install_stop_handlers() -> None:
     """SIGINT and SIGTERM: stop every descendant and raise KeyboardInterrupt here (main thread only)."""
     signal.signal(signal.SIGINT, _stop)

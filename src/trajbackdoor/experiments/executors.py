@@ -26,6 +26,7 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol
 
 from trajbackdoor.core.errors import ConfigError
+from trajbackdoor.core.processes import die_with_parent
 from trajbackdoor.experiments.tasks import NodeSpec, execute, execute_node
 
 
@@ -79,7 +80,13 @@ class LocalExecutor:
         self._pool = self._new_pool()
 
     def _new_pool(self) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"))
+        # a worker ends with this process, even one killed with SIGKILL (core/processes.py)
+        return ProcessPoolExecutor(
+            max_workers=self.jobs,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=die_with_parent,
+            initargs=(os.getpid(),),
+        )
 
     @property
     def slots(self) -> int:

@@ -204,6 +204,9 @@ def execute_node(spec: NodeSpec, cache: str, threads: int = 1) -> dict[str, Any]
         raise
 
 
+#: the environment variable that tells a node process the PID of the worker that started it
+PARENT_ENV = "TRAJBACKDOOR_NODE_PARENT"
+
 #: Node kinds run in a fresh Python process each (see :func:`execute`).
 ISOLATED_KINDS = frozenset({"train"})
 
@@ -236,6 +239,7 @@ def execute(spec: NodeSpec, cache: str, threads: int = 1) -> dict[str, Any]:
             text=True,
             capture_output=True,
             check=False,
+            env={**os.environ, PARENT_ENV: str(os.getpid())},
         )
         if result.returncode != 0:
             if error_file.exists():
@@ -248,6 +252,11 @@ def execute(spec: NodeSpec, cache: str, threads: int = 1) -> dict[str, Any]:
 
 def _main(argv: list[str]) -> int:
     """Child side of :func:`execute`: a node spec as JSON on stdin; errors go to the file ``argv[0]``."""
+    parent = os.environ.get(PARENT_ENV, "")
+    if parent.isdigit():  # end with the worker that started this process, however it ends
+        from trajbackdoor.core.processes import die_with_parent
+
+        die_with_parent(int(parent))
     values = json.loads(sys.stdin.read())
     raw = values["spec"]
     spec = NodeSpec(raw["kind"], raw["key"], raw["config"], {k: (v[0], v[1]) for k, v in raw["deps"].items()})
