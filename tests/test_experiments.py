@@ -10,6 +10,7 @@ import shutil
 import signal
 import subprocess
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import pandas as pd
@@ -40,6 +41,27 @@ RATIOS_COMPOSITE = (0.0, 0.05, 0.10, 0.30, 0.50, 0.70, 1.0)
 
 def _axes(recipe: str, *names: str, scale: str = "demo") -> set[tuple[object, ...]]:
     return {tuple(run.axes[n] for n in names) for run in expand_recipe(recipe, scale)}
+
+
+def _first_seen(values: Iterable[object]) -> list[object]:
+    """The distinct values in the order they first appear."""
+    return list(dict.fromkeys(values))
+
+
+def test_the_grids_axes_are_the_registries_in_registry_order(monkeypatch: pytest.MonkeyPatch) -> None:
+    from trajbackdoor.attack import responses, triggers
+    from trajbackdoor.defenses import masking
+
+    assert TRIGGERS == tuple(triggers.TRIGGERS) and RESPONSES == tuple(responses.RESPONSES)
+    assert NOISES == ("none", *masking.NOISES)
+    for scale in ("demo", "paper"):
+        assert _first_seen(r.axes["trigger"] for r in expand_recipe("trigger-types", scale)) == list(TRIGGERS)
+        assert _first_seen(r.axes["response"] for r in expand_recipe("composite", scale)) == list(RESPONSES)
+        assert _first_seen(r.axes["noise"] for r in expand_recipe("masking", scale)) == list(NOISES)
+    # read when the grid is expanded: a trigger registered now joins the trigger-types grid, last
+    monkeypatch.setitem(triggers.TRIGGERS, "test-late", triggers.TRIGGERS["brake"])
+    grid = expand_recipe("trigger-types", "demo")
+    assert _first_seen(r.axes["trigger"] for r in grid) == [*TRIGGERS, "test-late"]
 
 
 def test_recipes_are_the_grids_of_the_paper_spec() -> None:

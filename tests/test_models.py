@@ -331,3 +331,15 @@ def test_a_module_without_the_interface_is_not_a_predictor() -> None:
     layer = torch.nn.Linear(2, 2)
     assert not isinstance(layer, Predictor)
     assert not isinstance(layer, (Trainable, SocialAttention, Prunable))
+
+
+def test_the_registry_carries_each_model_s_presets_and_description() -> None:
+    from trajbackdoor.models import presets
+    from trajbackdoor.models.base import MODEL_INFO
+
+    import_models()
+    assert set(MODEL_INFO) == set(MODELS)
+    assert MODEL_INFO["autobot-ego"].presets is presets.PRESETS
+    assert MODEL_INFO["wayformer"].presets is presets.WAYFORMER_PRESETS
+    assert MODEL_INFO["constant-velocity"].presets == {}  # takes no preset
+    assert all(info.description for info in MODEL_INFO.values())

@@ -10,13 +10,6 @@ from trajbackdoor.core.console import make_console
 
 #: Data shapes a preset records for reference only: a run takes them from its dataset.
 SHAPE_KEYS = ("history_frames", "future_frames", "max_agents", "max_lanes", "lane_points")
-#: One line per model (a model registered without one shows its factory's docstring).
-DESCRIPTIONS = {
-    "autobot-ego": "AutoBot-Ego (Girgis et al., ICLR 2022), the paper's victim: attention over time and agents, "
-    "lane attention in the decoder, K modes",
-    "wayformer": "Wayformer (Nayakanti et al., ICRA 2023): early fusion, latent-query encoder, mode-query decoder",
-    "constant-velocity": "constant velocity of the target's last two observed frames (nothing to train)",
-}
 
 
 def register(app: CliApp) -> None:
@@ -32,19 +25,18 @@ def register(app: CliApp) -> None:
         from pathlib import Path
 
         from trajbackdoor.data.dataset import SampleConfig
-        from trajbackdoor.models import presets
-        from trajbackdoor.models.base import MODELS
+        from trajbackdoor.models.base import MODEL_INFO, MODELS, ModelInfo
         from trajbackdoor.training.config import TrainConfig, build_model, import_models, model_kwargs, shapes_of
 
         import_models()
         shapes = shapes_of(SampleConfig())
-        preset_tables = {"autobot-ego": presets.PRESETS, "wayformer": presets.WAYFORMER_PRESETS}
         table = Table("model", "preset", f"parameters (K = {modes})", "hyperparameters", "what it is", show_lines=True)
         for name in sorted(MODELS):
             factory = MODELS[name]
             takes_preset = "preset" in inspect.signature(factory).parameters
-            choices = preset_tables.get(name, {}) if takes_preset else {}
-            doc = DESCRIPTIONS.get(name) or (inspect.getdoc(factory) or "-").splitlines()[0]
+            info = MODEL_INFO.get(name, ModelInfo())  # the registry's description and presets
+            choices = info.presets if takes_preset else {}
+            doc = info.description or (inspect.getdoc(factory) or "-").splitlines()[0]
             for preset_name in choices or {"-": {}}:
                 config = TrainConfig(
                     data=Path("."), out=Path("."), model=name, preset="small" if preset_name == "-" else preset_name,

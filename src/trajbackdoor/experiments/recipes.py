@@ -31,9 +31,41 @@ from trajbackdoor.experiments.tasks import Node, config_key
 if TYPE_CHECKING:
     from trajbackdoor.defenses.leaderboard import Plan
 
-TRIGGERS = ("spatial-front", "spatial-back", "brake", "dad", "behavioral", "composite")
-RESPONSES = ("brake", "curve")
-NOISES = ("none", "drop-past", "mask-half-past", "mask-agents")
+
+def trigger_names() -> tuple[str, ...]:
+    """The trigger-types grid's triggers: every registered trigger (``attack.triggers.TRIGGERS``), in its order."""
+    from trajbackdoor.attack.triggers import TRIGGERS
+
+    return tuple(TRIGGERS)
+
+
+def response_names() -> tuple[str, ...]:
+    """The grids' TARs: every registered response (``attack.responses.RESPONSES``), in its order."""
+    from trajbackdoor.attack.responses import RESPONSES
+
+    return tuple(RESPONSES)
+
+
+def noise_names() -> tuple[str, ...]:
+    """The masking grid's noises: ``none``, then every masking noise (``defenses.masking.NOISES``), in its order."""
+    from trajbackdoor.defenses.masking import NOISES
+
+    return ("none", *NOISES)
+
+
+_DERIVED_NAMES: dict[str, Callable[[], tuple[str, ...]]] = {
+    "TRIGGERS": trigger_names,
+    "RESPONSES": response_names,
+    "NOISES": noise_names,
+}
+
+
+def __getattr__(name: str) -> tuple[str, ...]:
+    """``TRIGGERS``, ``RESPONSES``, ``NOISES``: the registries' names, read when asked for (the registries
+    import the attack code and torch, which expanding or listing recipes otherwise does without)."""
+    if name in _DERIVED_NAMES:
+        return _DERIVED_NAMES[name]()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass(frozen=True)
@@ -230,7 +262,7 @@ def _run(recipe: str, scale: Scale, node: Node, **axes: Any) -> Run:
 def trigger_types(scale: Scale) -> list[Run]:
     """The six triggers x ratio {0.10, 0.30}, brake TAR, K = 1."""
     runs = []
-    for trigger in _reduced(scale, "trigger_types_triggers", TRIGGERS):
+    for trigger in _reduced(scale, "trigger_types_triggers", trigger_names()):
         for ratio in _reduced(scale, "trigger_types_ratios", (0.10, 0.30)):
             node = protocol_node(scale, trigger, "brake", ratio, 1)
             runs.append(_run("trigger-types", scale, node, trigger=trigger, response="brake", ratio=ratio, k_modes=1))
@@ -240,7 +272,7 @@ def trigger_types(scale: Scale) -> list[Run]:
 def composite(scale: Scale) -> list[Run]:
     """Composite trigger x TAR {brake, curve} x ratio {0, 0.05, 0.10, 0.30, 0.50, 0.70, 1.0}, K = 1."""
     runs = []
-    for response in RESPONSES:
+    for response in response_names():
         for ratio in _reduced(scale, "ratios", (0.0, 0.05, 0.10, 0.30, 0.50, 0.70, 1.0)):
             node = protocol_node(scale, "composite", response, ratio, 1)
             runs.append(_run("composite", scale, node, trigger="composite", response=response, ratio=ratio, k_modes=1))
@@ -250,7 +282,7 @@ def composite(scale: Scale) -> list[Run]:
 def multimodal(scale: Scale) -> list[Run]:
     """Composite x TAR {brake, curve} x ratio {0.10, 0.30}, K = 5."""
     runs = []
-    for response in RESPONSES:
+    for response in response_names():
         for ratio in _reduced(scale, "multimodal_ratios", (0.10, 0.30)):
             node = protocol_node(scale, "composite", response, ratio, 5)
             runs.append(_run("multimodal", scale, node, trigger="composite", response=response, ratio=ratio, k_modes=5))
@@ -260,7 +292,7 @@ def multimodal(scale: Scale) -> list[Run]:
 def qualitative(scale: Scale) -> list[Run]:
     """Composite at 30 %, K = 5: one test scene per TAR, with and without the trigger."""
     runs = []
-    for response in RESPONSES:
+    for response in response_names():
         model = train_node(scale, data_node(scale, "composite", response, 0.30), 5)
         config = {"trigger": "composite", "response": response, "ratio": 0.30, "n_scenes": 1, "seed": scale.seed}
         node = Node("qualitative", config, {"dataset": dataset_node(scale), "model": model})
@@ -271,7 +303,7 @@ def qualitative(scale: Scale) -> list[Run]:
 def offroad(scale: Scale) -> list[Run]:
     """Composite x TAR {brake, curve} x ratio {0, 0.10, 0.30}: share of training futures off the road."""
     runs = []
-    for response in RESPONSES:
+    for response in response_names():
         for ratio in _reduced(scale, "offroad_ratios", (0.0, 0.10, 0.30)):
             data = data_node(scale, "composite", response, ratio)
             node = Node("offroad", {"split": "train", "seed": scale.seed}, {"data": data})
@@ -291,7 +323,7 @@ def masking(scale: Scale) -> list[Run]:
     """
     runs = []
     for response in _reduced(scale, "masking_responses", MASKING_RESPONSES):
-        for noise in _reduced(scale, "masking_noises", NOISES):
+        for noise in _reduced(scale, "masking_noises", noise_names()):
             for ratio in _reduced(scale, "masking_ratios", (0.0, 0.10, 0.30)):
                 node = protocol_node(scale, "composite", response, ratio, 1, noise)
                 axes = {"trigger": "composite", "response": response, "ratio": ratio, "k_modes": 1, "noise": noise}
@@ -302,7 +334,7 @@ def masking(scale: Scale) -> list[Run]:
 def clustering(scale: Scale) -> list[Run]:
     """k-means on the futures of a poisoned validation split, ratio {0.05, 0.10, 0.30}, k in 2..50, both TARs."""
     runs = []
-    for response in RESPONSES:
+    for response in response_names():
         for ratio in _reduced(scale, "clustering_ratios", (0.05, 0.10, 0.30)):
             data = poisoned_val_node(scale, "composite", response, ratio)
             k_min, k_max = scale.clustering_k

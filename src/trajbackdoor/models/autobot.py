@@ -461,7 +461,12 @@ def _zero_invalid(values: torch.Tensor, valid: torch.Tensor, name: str) -> torch
     return zeroed
 
 
-@register_model("autobot-ego")
+@register_model(
+    "autobot-ego",
+    description="AutoBot-Ego (Girgis et al., ICLR 2022), the paper's victim: attention over time and agents, "
+    "lane attention in the decoder, K modes",
+    presets=presets.PRESETS,
+)
 def build_autobot(
     preset: str = "small",
     *,

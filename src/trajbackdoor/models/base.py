@@ -9,8 +9,8 @@ parts that need it check with ``isinstance``. Models are registered by name in :
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import torch
@@ -21,7 +21,9 @@ from trajbackdoor.data.batch import BATCH_ARRAYS, Batch
 __all__ = [
     "BATCH_ARRAYS",
     "MODELS",
+    "MODEL_INFO",
     "Batch",
+    "ModelInfo",
     "Prediction",
     "Predictor",
     "Prunable",
@@ -86,9 +88,26 @@ ModelFactory = Callable[..., Any]
 MODELS: dict[str, ModelFactory] = {}
 
 
-def register_model(name: str) -> Callable[[ModelFactory], ModelFactory]:
+@dataclass(frozen=True)
+class ModelInfo:
+    """What the registry tells about a model besides its factory (``trajbackdoor list models`` shows it)."""
+
+    #: one line; empty: the factory's docstring
+    description: str = ""
+    #: preset name -> hyperparameters (the factory's ``preset`` choices); empty: the factory takes no preset
+    presets: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+
+#: name -> what :func:`register_model` was told about the model.
+MODEL_INFO: dict[str, ModelInfo] = {}
+
+
+def register_model(
+    name: str, *, description: str = "", presets: Mapping[str, Mapping[str, Any]] | None = None
+) -> Callable[[ModelFactory], ModelFactory]:
     def decorate(factory: ModelFactory) -> ModelFactory:
         MODELS[name] = factory
+        MODEL_INFO[name] = ModelInfo(description, presets if presets is not None else {})
         return factory
 
     return decorate

@@ -70,7 +70,9 @@ class ConstantVelocity(nn.Module):
         return torch.cat([p_last, velocity], dim=-1)
 
 
-@register_model("constant-velocity")
+@register_model(
+    "constant-velocity", description="constant velocity of the target's last two observed frames (nothing to train)"
+)
 def build_constant_velocity(
     history_frames: int = 5, future_frames: int = 12, modes: int = 1, scale_m: float = 1.0, **_: object
 ) -> ConstantVelocity:

@@ -349,7 +349,11 @@ def closest_mode_loss(
     return nll_term + classification, {"nll": nll_term, "classification": classification}
 
 
-@register_model("wayformer")
+@register_model(
+    "wayformer",
+    description="Wayformer (Nayakanti et al., ICRA 2023): early fusion, latent-query encoder, mode-query decoder",
+    presets=presets.WAYFORMER_PRESETS,
+)
 def build_wayformer(
     preset: str = "small",
     *,
