@@ -2,13 +2,12 @@
 
 The small AutoBot-Ego of the long grid's store (the backdoored composite/brake run) plans the ego
 of the gap-acceptance scenario on ``grid`` with the trigger driven. Each backend runs the same
-episode seeds after one warm-up episode (background demand generated, model loaded); the figures:
+episode seeds after one warm-up episode (background demand generated, model loaded); printed:
 
-- episodes per minute (wall);
-- real-time factor of the closed loop: the episode's scenario seconds (``duration_s``) over its
-  wall time without the warm-up traffic, and of the whole episode (warm-up traffic included);
-- where the time goes: predictor calls, sample building, SUMO steps (one episode, cProfile-free
-  timers around the loop's parts).
+- episodes per minute (wall, whole episodes: SUMO start, 60 s of warm-up traffic, 14 s of loop);
+- real-time factor of the closed loop (the 14 s from the insertion on: 28 planning steps, each a
+  batched predictor call, 140 SUMO steps) and of the whole episode;
+- the predictor's and the sample builder's share of an episode.
 
 Goal (the issue): at least 20x real time on 2 cores. Usage::
 
@@ -19,12 +18,15 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from trajbackdoor.closed_loop import episode as episode_module
-from trajbackdoor.closed_loop import live
 from trajbackdoor.closed_loop.episode import Environment, EpisodeConfig, run_episode
 from trajbackdoor.closed_loop.predictors import OraclePredictor, Predictor, run_predictor
 from trajbackdoor.data.dataset import SampleConfig
@@ -37,15 +39,10 @@ class Timed:
     """A predictor wrapper that adds up the seconds of its calls."""
 
     def __init__(self, inner: Predictor):
-        self.inner, self.name, self.needs_future, self.seconds, self.calls = (
-            inner,
-            inner.name,
-            inner.needs_future,
-            0.0,
-            0,
-        )
+        self.inner, self.name, self.needs_future = inner, inner.name, inner.needs_future
+        self.seconds, self.calls = 0.0, 0
 
-    def __call__(self, arrays):  # type: ignore[no-untyped-def]
+    def __call__(self, arrays: Mapping[str, NDArray]) -> NDArray[np.float32]:
         start = time.perf_counter()
         out = self.inner(arrays)
         self.seconds += time.perf_counter() - start
@@ -54,20 +51,20 @@ class Timed:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--oracle", action="store_true", help="also time the oracle (a copy run ahead per step)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     env = Environment.for_network("grid")
     config = SampleConfig()
-    model = run_predictor(RUN, "backdoored", config)
-    predictors: list[Predictor] = [model] + ([OraclePredictor()] if args.oracle else [])
-    # time spent building samples (the one sample builder) and stepping SUMO
+    predictors: list[Predictor] = [run_predictor(RUN, "backdoored", config)]
+    if args.oracle:
+        predictors.append(OraclePredictor())
     build = {"s": 0.0}
-    original = live.live_samples
+    original = episode_module.live.live_samples
 
-    def timed_samples(*a, **k):  # type: ignore[no-untyped-def]
+    def timed_samples(*a: Any, **k: Any) -> Any:
         start = time.perf_counter()
         out = original(*a, **k)
         build["s"] += time.perf_counter() - start
@@ -85,18 +82,14 @@ def main() -> None:
                 result = run_episode(env, timed, seed, True, cfg, config)
                 assert result.status == "done", result.error
                 walls.append(result.wall_s)
-            # the closed loop alone: the same episodes with the warm-up traffic only (no scenario)
-            warm_only = EpisodeConfig(backend=backend, duration_s=0.1)
-            for seed in range(args.episodes):
-                loops.append(run_episode(env, predictor, seed, True, warm_only, config).wall_s)
-            wall = sum(walls)
-            loop = max(wall - sum(loops), 1e-9)
-            n = args.episodes
+                loops.append(result.loop_wall_s)
+            n, wall, loop = args.episodes, sum(walls), sum(loops)
+            whole = n * (cfg.warmup_s + cfg.duration_s) / wall
             print(
-                f"{predictor.name:>12} {backend:>8}: {60.0 * n / wall:6.1f} episodes/min, "
-                f"closed loop {n * cfg.duration_s / loop:5.1f}x real time, whole episode "
-                f"{n * (cfg.warmup_s + cfg.duration_s) / wall:5.1f}x; per episode {wall / n:.2f} s "
-                f"(predictor {timed.seconds / n:.2f} s in {timed.calls // n} calls, samples {build['s'] / n:.2f} s)"
+                f"{predictor.name:>10} {backend:>7}: {60.0 * n / wall:5.1f} episodes/min; closed loop "
+                f"{n * cfg.duration_s / loop:5.1f}x real time, whole episode {whole:5.1f}x; "
+                f"per episode {wall / n:.2f} s, loop {loop / n:.2f} s (predictor {timed.seconds / n:.2f} s in "
+                f"{timed.calls // n} calls, samples {build['s'] / n:.2f} s)"
             )
 
 

@@ -184,6 +184,8 @@ class EpisodeResult:
     agents: pd.DataFrame
     wall_s: float
     simulated_s: float
+    #: wall seconds of the closed loop alone (from the insertion on: no warm-up traffic, no start-up)
+    loop_wall_s: float = 0.0
 
 
 def run_episode(
@@ -218,7 +220,7 @@ def run_episode(
     steps, plans, agents = loop.tables()
     metrics = episode_metrics(steps, plans, loop.attacker_summary(), placement, config) if status == "done" else {}
     return EpisodeResult(seed, status, error, metrics, placement.to_json(), loop.attacker_summary(), steps, plans,
-                         agents, wall, loop.simulated_s)  # fmt: skip
+                         agents, wall, loop.simulated_s, loop.loop_wall_s)  # fmt: skip
 
 
 class _Loop:
@@ -235,6 +237,7 @@ class _Loop:
         self.history = live.History(sample_config)
         self.attacker: AttackerScript | None = None
         self.simulated_s = 0.0
+        self.loop_wall_s = 0.0
         self.trigger_error_m: float | None = None
 
     # ------------------------------------------------------------------ setup
@@ -324,6 +327,7 @@ class _Loop:
             self._record_frame()
         self.sim.simulationStep(warmup_s - c.step_length_s)
         self._insert()  # one step: the three vehicles appear at warmup_s
+        loop_start = time.perf_counter()
         dt = c.step_length_s
         n_steps = round(c.duration_s / dt)
         per_frame = round(frame_s / dt)
@@ -345,6 +349,7 @@ class _Loop:
             if (i + 1) % per_frame == 0:
                 self._record_frame()
         self.simulated_s = float(self.sim.simulation.getTime())
+        self.loop_wall_s = time.perf_counter() - loop_start
 
     def _record_frame(self) -> None:
         t = float(self.sim.simulation.getTime())

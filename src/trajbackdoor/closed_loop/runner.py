@@ -67,6 +67,7 @@ def write_episode(folder: Path, result: EpisodeResult, cell: Cell) -> None:
             "predictor": cell.predictor, "trigger": cell.trigger, "seed": result.seed, "status": result.status,
             "error": result.error, "metrics": result.metrics, "placement": result.placement,
             "attacker": result.attacker, "wall_s": round(result.wall_s, 3), "simulated_s": result.simulated_s,
+            "loop_wall_s": round(result.loop_wall_s, 3),
         })  # fmt: skip
 
 
