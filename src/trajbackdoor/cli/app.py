@@ -56,7 +56,7 @@ def build_app() -> typer.Typer:
     root = typer.Typer(
         help="Backdoor attacks on trajectory prediction, and defenses against them.\n\n"
         "Exit status: 0 done, 1 a failed experiment run, 2 bad input or usage (one line; add --debug anywhere "
-        "on the command line for the traceback), 130 interrupted.",
+        "on the command line for the traceback), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM).",
         no_args_is_help=True,
         pretty_exceptions_enable=False,
         add_completion=False,
