@@ -1,4 +1,4 @@
-"""Removal + retraining, the masking defense, the eight defenses in the CLI, and the defenses leaderboard."""
+"""Removal + retraining, the masking defense, the nine defenses in the CLI, and the defenses leaderboard."""
 
 from __future__ import annotations
 
@@ -19,11 +19,12 @@ from trajbackdoor.defenses.retrain import backdoor_effect, write_filtered_datase
 
 __all__ = ["defense_setup", "single_thread"]  # fixtures
 
-EIGHT = {
+NINE = {
     "offroad": "data-side",
     "clustering": "data-side",
     "masking": "training-side",
     "counterfactual": "test-time",
+    "counterfactual-data": "data-side",
     "social-attention": "test-time",
     "spectral": "data-side",
     "activation-clustering": "data-side",
@@ -125,7 +126,7 @@ def test_retrain_bad_inputs_are_one_line_exit_2_nothing_written(
     assert not out.exists()
 
 
-def test_list_defenses_shows_the_eight_with_their_kind(
+def test_list_defenses_shows_the_nine_with_their_kind(
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from trajbackdoor.defenses.base import load_defenses
@@ -133,11 +134,11 @@ def test_list_defenses_shows_the_eight_with_their_kind(
     monkeypatch.setenv("COLUMNS", "240")  # names unwrapped
 
     registry = load_defenses()
-    assert {name: cls.kind for name, cls in registry.items()} == EIGHT
-    assert {plan.defense for plan in PLANS} == set(EIGHT)
+    assert {name: cls.kind for name, cls in registry.items()} == NINE
+    assert {plan.defense for plan in PLANS} == set(NINE)
     main(["list", "defenses"])
     printed = capsys.readouterr().out
-    for name, kind in EIGHT.items():
+    for name, kind in NINE.items():
         assert name in printed and f"({kind})" in printed
 
 
@@ -177,9 +178,9 @@ def test_the_defenses_recipe_runs_end_to_end_at_the_tiny_scale_one_row_per_defen
     write_results_table(out)
     table = load_results_table(out)
     rows = table[(table["recipe"] == "defenses") & (table["block"] == "leaderboard")]
-    assert sorted(rows["defense"]) == sorted(EIGHT) and len(rows) == 8
+    assert sorted(rows["defense"]) == sorted(NINE) and len(rows) == 9
     rows = rows.set_index("defense")
-    detecting = [name for name, kind in EIGHT.items() if kind in ("data-side", "test-time")]
+    detecting = [name for name, kind in NINE.items() if kind in ("data-side", "test-time")]
     assert rows.loc[detecting, "auroc"].between(0, 1).all()
     assert rows.loc[["masking", "fine-pruning"], "auroc"].isna().all()
     retrained = ["spectral", "activation-clustering", "masking", "fine-pruning", "counterfactual", "social-attention"]

@@ -91,6 +91,8 @@ class CounterfactualData(Defense[CounterfactualDataOptions]):
             "n_judged": int(np.isfinite(scores).sum()),
             "n_flagged": int(flagged.sum()),
             **calibration,
+            # samples forwarded through the model: calibration and examination, each with its removals
+            "model_calls": int(calibration["calibration_model_calls"] + calibration["examine_model_calls"]),
         }
         if inputs.manifest is not None:
             summary["n_poisoned"] = int(np.isin(rows, inputs.poisoned_rows()).sum())

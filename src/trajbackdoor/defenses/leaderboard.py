@@ -58,12 +58,14 @@ class Plan:
     retrain: bool = False
 
 
-#: The eight defenses; spectral signatures and activation clustering retrain without what they flag.
+#: The nine defenses; spectral signatures and activation clustering retrain without what they flag.
 PLANS: tuple[Plan, ...] = (
     Plan("offroad", "offroad"),
     Plan("clustering", "clustering"),
     Plan("masking", "masking"),
     Plan("counterfactual", "counterfactual"),
+    # the same score on the training inputs (a poisoned row is an input with the trigger): a data-side defense
+    Plan("counterfactual-data", "counterfactual-data"),
     Plan("social-attention", "social-attention"),
     Plan("spectral", "spectral", retrain=True),
     Plan("activation-clustering", "activation-clustering", retrain=True),

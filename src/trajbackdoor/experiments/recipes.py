@@ -348,6 +348,7 @@ def clustering(scale: Scale) -> list[Run]:
 DEFENSE_OPTIONS: dict[str, dict[str, dict[str, Any]]] = {
     "tiny": {
         "counterfactual": {"calibration_samples": 24, "test_samples": 24},
+        "counterfactual-data": {"calibration_samples": 24, "max_samples": 300},
         "social-attention": {"calibration_samples": 24, "test_samples": 24},
         "masking": {"calibration_samples": 24, "test_samples": 24},
         "spectral": {"pseudo_classes": 2, "min_class_size": 5},
@@ -366,7 +367,7 @@ DEFENSE_EFFECT: dict[str, dict[str, Any]] = {"tiny": {"calibration_samples": 24,
 
 
 def defenses(scale: Scale) -> list[Run]:
-    """Every defense (the paper's three and this project's five) against the backdoor the scale's demo learns
+    """Every defense (the paper's three and this project's six) against the backdoor the scale's demo learns
     (:func:`demo_setting`: composite/brake at 30 %), K = 1, one run per defense; spectral signatures and
     activation clustering retrain without what they flag. The backdoored model is the composite recipe's."""
     from trajbackdoor.defenses.leaderboard import PLANS
@@ -447,7 +448,7 @@ def leaderboard(scale: Scale) -> list[Run]:
     return runs
 
 
-#: What it may take to learn the composite backdoor at 5 % (issue "the paper's ratios 2/2"): one factor
+#: What it may take to learn the composite backdoor at 5 %: one factor
 #: changed at a time against the ``long`` scale's composite/brake 5 % point, name -> changes of the scale
 #: (``dataset``, ``model``, ``train``: merged into the scale's; ``poisoning``: see :class:`Scale`).
 FACTORS: dict[str, Mapping[str, Any]] = {
