@@ -16,13 +16,14 @@ build the payload and write the page, the page's size, then in headless Chromium
   95th percentile and max.
 
 Goal: load < 2 s, switch < 100 ms. ``--screenshots DIR`` also trains a small model on the poisoned
-tiny SUMO data and writes ``workbench-defense.png`` (clustering) and ``workbench-evaluation.png``.
+tiny SUMO data (and a clean one), evaluates it with ``evaluate --protocol backdoor --save-predictions
+--baseline-run`` and writes ``workbench-defense.png`` (clustering) and ``workbench-evaluation.png``
+(``--no-bench``: only these).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import tempfile
@@ -33,7 +34,7 @@ import numpy as np
 import pandas as pd
 
 from common import simulated_dataset
-from trajbackdoor.attack.poison import make_triggered, poison_dataset
+from trajbackdoor.attack.poison import poison_dataset
 from trajbackdoor.data.dataset import Dataset, load_dataset
 from trajbackdoor.defenses.runner import defend_to_directory
 from trajbackdoor.workbench.browser import Browser
@@ -128,62 +129,42 @@ def run_bench(data: Path, samples: int, turns: int, work: Path) -> None:
 # ------------------------------------------------------------------------------ screenshots
 
 
-def evaluation_folder(run: Path, dataset: Dataset, out: Path, n: int = 80) -> Path:
-    """An evaluation folder in the backdoor protocol's format from ``run`` (and constant velocity as baseline)."""
-    from trajbackdoor.evaluation.backdoor import evaluate_run
-
-    from trajbackdoor.models.baselines import ConstantVelocity
-    from trajbackdoor.training.inference import load_run, predict
-
-    evaluate_run(run, dataset, "test", out, save_predictions=True)
-    model, config = load_run(run, dataset, "best")
-    metrics = json.loads((out / "metrics.json").read_text())
-    with np.load(out / "predictions.npz") as clean:
-        index = clean["index"][:n]
-    triggered = make_triggered(dataset, index, "composite", "curve", 0)
-    arrays = dict(triggered.arrays)
-    tar = arrays["fut_xy"][:, 0].copy()
-    arrays["fut_xy"] = arrays["fut_xy"].copy()
-    arrays["fut_xy"][:, 0] = triggered.original_fut_xy
-    ids = dataset.meta["sample_id"].to_numpy(dtype=str)
-    names = ["hist_xy", "hist_valid", "fut_xy", "fut_valid", "agent_type", "lane_xy", "lane_valid"]
-    np.savez(
-        out / "predictions_triggered.npz", sample_id=ids[triggered.indices], index=triggered.indices,
-        **predict(model, arrays, config=config), **{k: arrays[k] for k in names}, tar_xy=tar,
-        trigger_slot=triggered.manifest["trigger_slot"].to_numpy(dtype=np.int64),
-    )  # fmt: skip
-    baseline = ConstantVelocity()
-    for suffix, source in (("", dataset), ("_triggered", arrays)):
-        rows = index if suffix == "" else None
-        kept = index if suffix == "" else triggered.indices
-        np.savez(
-            out / f"baseline_predictions{suffix}.npz",
-            sample_id=ids[kept],
-            index=kept,
-            **predict(baseline, source, rows),
-        )
-    metrics["baseline_run"] = "constant-velocity"
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    return out
-
-
 def screenshots(out_dir: Path, work: Path) -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from attack_data import tiny_sumo
+    from trajbackdoor.cli.app import main as cli_main
     from trajbackdoor.training.config import TrainConfig
     from trajbackdoor.training.trainer import train
 
-    poisoned = poisoned_copy(tiny_sumo(), work / "tiny-poisoned", ratio=0.3)
-    defend_to_directory("clustering", poisoned, work / "clustering", options={"k_max": 12})
-    run = train(
-        TrainConfig.model_validate(
-            {"data": poisoned.path, "out": work / "run-curve-30pct", "modes": 3, "epochs": 6, "batch_size": 64,
-             "progress": False}
-        )
+    base = work / "tiny-sumo"  # a copy that lives as long as the working folder (the poisoned data points to it)
+    if not base.exists():
+        shutil.copytree(tiny_sumo(), base)
+    poisoned = poisoned_copy(base, work / "tiny-poisoned", ratio=0.3)
+    if not (work / "clustering").exists():
+        defend_to_directory("clustering", poisoned, work / "clustering", options={"k_max": 12})
+    runs = {}
+    # the backdoored model: small AutoBot-Ego, 3 modes, 12 epochs on the 1029 poisoned train samples (minutes on
+    # 2 cores); the clean model beside it: constant velocity on the clean data (no training)
+    plans = {
+        "curve-30pct": {"data": poisoned.path, "modes": 3, "epochs": 12, "batch_size": 32, "lr": 2e-3,
+                        "lr_milestones": [8], "limit_val_samples": 128, "learning_curve_samples": 0},
+        "clean-constant-velocity": {"data": base, "model": "constant-velocity", "modes": 1},
+    }  # fmt: skip
+    for name, plan in plans.items():
+        values = {**plan, "out": work / f"run-{name}", "progress": False}
+        runs[name] = work / f"run-{name}"
+        if not (runs[name] / "done.json").exists():
+            shutil.rmtree(runs[name], ignore_errors=True)
+            train(TrainConfig.model_validate(values))
+    evaluation = work / "evaluation"
+    shutil.rmtree(evaluation, ignore_errors=True)
+    cli_main(
+        [str(a) for a in ("evaluate", runs["curve-30pct"], "--data", poisoned.path, "--protocol", "backdoor",
+         "--save-predictions", "--baseline-run", runs["clean-constant-velocity"], "--limit", "80", "--out", evaluation)]
     )  # fmt: skip
-    evaluation = evaluation_folder(run, poisoned, work / "evaluation")
     out_dir.mkdir(parents=True, exist_ok=True)
     for name, source in (("defense", work / "clustering"), ("evaluation", evaluation)):
+        shutil.rmtree(work / f"page-{name}", ignore_errors=True)
         page = write_page(load_source(source), work / f"page-{name}")
         with Browser(width_px=1200, height_px=720) as browser:
             browser.open(page / "index.html")
@@ -206,14 +187,19 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=20000)
     parser.add_argument("--turns", type=int, default=3)
     parser.add_argument("--screenshots", type=Path, help="also write the README's screenshots into this folder")
+    parser.add_argument("--no-bench", action="store_true", help="only the screenshots")
+    parser.add_argument("--work", type=Path, help="working folder, kept (trained runs reused); default: temporary")
     args = parser.parse_args()
-    work = Path(tempfile.mkdtemp(prefix="trajbackdoor-bench-workbench-"))
+    work = args.work or Path(tempfile.mkdtemp(prefix="trajbackdoor-bench-workbench-"))
+    work.mkdir(parents=True, exist_ok=True)
     try:
-        run_bench(simulated_dataset("demo", args.dataset), args.samples, args.turns, work)
+        if not args.no_bench:
+            run_bench(simulated_dataset("demo", args.dataset), args.samples, args.turns, work)
         if args.screenshots:
             screenshots(args.screenshots, work)
     finally:
-        shutil.rmtree(work, ignore_errors=True)
+        if args.work is None:
+            shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":

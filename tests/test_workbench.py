@@ -2,15 +2,20 @@
 
 Inputs are real: the tiny SUMO dataset poisoned with the composite trigger and the curve TAR, the
 clustering and off-road defenses run on it, and ``evaluate --protocol backdoor --save-predictions
---baseline-run`` of a tiny AutoBot-Ego (three modes, a few batches) trained on it, beside one trained
-on the clean data.
+--baseline-run`` of a tiny AutoBot-Ego (three modes, a few batches) trained on it, beside a constant
+velocity "run" on the clean data (the clean model).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
+import signal
+import subprocess
+import sys
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +31,7 @@ from trajbackdoor.training.config import TrainConfig
 from trajbackdoor.training.trainer import train
 from trajbackdoor.workbench.browser import Browser, find_chromium
 from trajbackdoor.workbench.marks import score_marks
-from trajbackdoor.workbench.page import js_call, page_order
+from trajbackdoor.workbench.page import js_call, page_order, write_page
 from trajbackdoor.workbench.payload import simplified_polylines
 from trajbackdoor.workbench.sources import load_source
 
@@ -73,11 +78,12 @@ def defense_page(root: Path, clustering_dir: Path) -> Path:
 TINY_MODEL = {"d_model": 16, "heads": 2, "map_heads": 2, "ff": 32, "encoder_blocks": 1}
 
 
-def train_tiny(data: Path, out: Path) -> Path:
+def train_tiny(data: Path, out: Path, **options: object) -> Path:
     """A tiny AutoBot-Ego with three modes, one epoch on a few batches: a real run, in seconds."""
     values = {
         "data": data, "out": out, "modes": 3, "epochs": 1, "batch_size": 32, "limit_train_samples": 96,
-        "limit_val_samples": 32, "model_options": TINY_MODEL, "progress": False,
+        "limit_val_samples": 32, "model_options": TINY_MODEL, "progress": False, "learning_curve_samples": 0,
+        **options,
     }  # fmt: skip
     return train(TrainConfig.model_validate(values))
 
@@ -86,7 +92,7 @@ def train_tiny(data: Path, out: Path) -> Path:
 def evaluation_dir(root: Path, poisoned: Dataset) -> Path:
     """``evaluate --protocol backdoor --save-predictions --baseline-run``: a run named by an HTML-hostile string."""
     run = train_tiny(poisoned.path, root / HOSTILE_RUN)
-    baseline = train_tiny(Path(tiny_sumo()), root / "clean-run")
+    baseline = train_tiny(Path(tiny_sumo()), root / "clean-run", model="constant-velocity", modes=1, model_options={})
     out = root / "evaluation"
     _cli(
         ["evaluate", run, "--data", poisoned.path, "--protocol", "backdoor", "--save-predictions",
@@ -221,6 +227,7 @@ def test_evaluation_page_shows_clean_and_triggered_with_predictions_and_the_tar(
     browser.open(evaluation_page / "index.html")
     assert browser.evaluate("document.querySelectorAll('svg.scene').length") == 2
     assert browser.evaluate("document.getElementById('title').textContent").startswith(HOSTILE_RUN)
+    assert HOSTILE_RUN in browser.evaluate("document.getElementById('legend').textContent")
     assert browser.evaluate("window.__pwned") is None and browser.evaluate("document.images.length") == 0
     with np.load(evaluation_dir / "baseline_predictions.npz") as baseline:
         k_baseline = baseline["xy"].shape[1]
@@ -326,3 +333,41 @@ def test_plain_evaluation_has_one_panel_scored_by_clean_min_ade(evaluation_dir: 
         expected = ((error * valid).sum(-1) / valid.sum(-1)).min(-1)
     assert payload.score_name == "clean minADE (m)"
     np.testing.assert_allclose(payload.scores, expected, rtol=1e-5)
+
+
+def test_serve_serves_the_page_on_localhost(clustering_dir: Path, tmp_path: Path) -> None:
+    exe = Path(sys.executable).with_name("trajbackdoor")
+    command = [str(exe), "inspect", str(clustering_dir), "--out", str(tmp_path / "page"), "--serve", "--port", "0"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert process.stdout is not None
+        url = None
+        for line in process.stdout:
+            match = re.search(r"serving (http://127\.0\.0\.1:\d+/)index\.html", line)
+            if match:
+                url = match.group(1)
+                break
+        assert url is not None, "no 'serving' line"
+        with urllib.request.urlopen(url + "index.html", timeout=30) as reply:
+            assert b'<script src="data/index.js">' in reply.read()
+        with urllib.request.urlopen(url + "data/chunk-00000.js", timeout=30) as reply:
+            assert reply.read().startswith(b"TBW.chunk(0,")
+    finally:
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=30) in (0, 130)
+
+
+def test_a_sample_without_a_baseline_prediction_is_drawn_without_it(evaluation_dir: Path, tmp_path: Path) -> None:
+    partial = tmp_path / "partial"
+    shutil.copytree(evaluation_dir, partial)
+    with np.load(partial / "baseline_predictions_triggered.npz") as saved:
+        kept = {key: saved[key][1:] for key in saved.files}  # the first triggered sample has no baseline
+        missing = str(saved["sample_id"][0])
+    np.savez(partial / "baseline_predictions_triggered.npz", **kept)
+    payload = load_source(partial)
+    page = write_page(payload, tmp_path / "page", chunk_size=len(payload))
+    text = (page / "data" / "chunk-00000.js").read_text()
+    chunk = json.loads(json.loads(text[text.index("JSON.parse(") + len("JSON.parse(") : -len("));\n")]))
+    order = list(np.asarray(payload.sample_ids)[page_order(payload.scores)])
+    triggered = chunk["panels"][1][order.index(missing)]
+    assert len(triggered["p"]) == 2 and len(triggered["p"][0]) == 3 and triggered["p"][1] == []

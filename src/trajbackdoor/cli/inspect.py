@@ -28,7 +28,7 @@ def register(app: CliApp) -> None:
         port: Annotated[int, typer.Option("--port", help="port for --serve (0: any free one)")] = 8000,
     ) -> None:
         """Write a self-contained page (opens from disk, no server needed) to look through the scenes of SOURCE,
-        mark samples suspicious or fine and export the marks as CSV (for `defend inspect-score`)."""
+        mark samples suspicious or fine and export the marks as CSV (for `trajbackdoor inspect-score`)."""
         from trajbackdoor.core.io import check_output_free
         from trajbackdoor.workbench.page import write_page
         from trajbackdoor.workbench.sources import load_source

@@ -57,8 +57,8 @@ HTML = """<!DOCTYPE html>
     <div id="panels"></div>
     <div id="legend">
       <span class="key target">target</span><span class="key other">other agents</span>
-      <span class="key truth">target's future</span><span class="key pred">predictions (opacity: probability)</span>
-      <span class="key baseline">baseline</span><span class="key tar">TAR</span>
+      <span class="key truth">target's future</span><span id="legend-predictions"></span>
+      <span class="key tar">TAR</span>
       <span class="key trigger">trigger agent (reveal)</span><span class="key original">clean future (reveal)</span>
     </div>
     <div id="help">&rarr;/j next &middot; &larr;/k previous &middot; s suspicious &middot; f fine &middot; u clear
@@ -135,6 +135,8 @@ svg .tar { fill: none; stroke: #ef6c00; stroke-width: 3; stroke-dasharray: 8 4; 
 svg .original { fill: none; stroke: #455a64; stroke-width: 2; stroke-dasharray: 2 3; }
 svg text { font-family: system-ui, sans-serif; }
 svg .prob { fill: #4a148c; }
+svg .prob.set1 { fill: #5d4037; }
+#legend-predictions { display: contents; }
 svg .scale line { stroke: #000; stroke-width: 2; vector-effect: non-scaling-stroke; }
 #legend { display: flex; flex-wrap: wrap; gap: 4px 14px; font-size: 11px; padding: 4px 0; color: #444; }
 .key::before { content: ""; display: inline-block; width: 18px; height: 0; margin-right: 4px; vertical-align: middle;
@@ -317,8 +319,12 @@ JS = r"""
       }
       out.push(p);
     }
-    if (labels && cluster === null) {  // group by cluster, score order inside each
-      out.sort(function (a, b) { return (labels[a] - labels[b]) || (a - b); });
+    if (labels && cluster === null) {  // grouped by cluster, smallest (rarest) first, score order inside each
+      var size = {};
+      for (var q = 0; q < ix.n; q++) { size[labels[q]] = (size[labels[q]] || 0) + 1; }
+      out.sort(function (a, b) {
+        return (size[labels[a]] - size[labels[b]]) || (labels[a] - labels[b]) || (a - b);
+      });
     }
     S.filtered = out;
     if (before === undefined && S.saved && S.saved.current) {  // the page reopens where the person was
@@ -328,7 +334,7 @@ JS = r"""
     var at = before === undefined ? -1 : out.indexOf(before);
     S.cur = at >= 0 ? at : 0;
     $('count').textContent = out.length + ' of ' + ix.n + ' samples, ordered by ' +
-      (labels && cluster === null ? 'cluster, then ' : '') + ix.scoreName + ' (highest first)';
+      (labels && cluster === null ? 'cluster (smallest first), then ' : '') + ix.scoreName + ' (highest first)';
     $('list-spacer').style.height = (out.length * ROW_PX) + 'px';
     renderList();
     return out.length ? TBW.go(S.cur) : Promise.resolve(clearScene());
@@ -465,9 +471,9 @@ JS = r"""
         var line = svgEl('polyline', { 'class': 'pred set' + j, points: points(mode[1]), opacity: opacity }, g);
         svgEl('title', {}, line).textContent = def.predictions[j] + ': p = ' + mode[0];
         var n = mode[1].length;
-        var label = svgEl('text', { 'class': 'prob', x: mode[1][n - 2] / 10 + 4 * unit, y: -mode[1][n - 1] / 10,
-          'font-size': 11 * unit }, g);
-        label.textContent = (j ? def.predictions[j] + ' ' : '') + mode[0].toFixed(2);
+        var label = svgEl('text', { 'class': 'prob set' + j, x: mode[1][n - 2] / 10 + 4 * unit,
+          y: -mode[1][n - 1] / 10 + (j ? 11 : 0) * unit, 'font-size': 11 * unit }, g);
+        label.textContent = mode[0].toFixed(2);
       });
     });
     // scale bar, bottom left, about a fifth of the view
@@ -612,6 +618,12 @@ JS = r"""
       });
       if (ix.clusterDefault !== null) { $('cluster-k').value = String(ix.clusterDefault); fillClusters(); }
     }
+    var names = [];  // one legend entry per model drawn (run, then baseline), its name as text
+    ix.panels.forEach(function (p) { p.predictions.forEach(function (name, j) { names[j] = names[j] || name; }); });
+    names.forEach(function (name, j) {
+      $('legend-predictions').appendChild(el('span', 'key ' + (j ? 'baseline' : 'pred'),
+        (j ? 'baseline ' : 'predictions of ') + name + ' (label, opacity: mode probability)'));
+    });
     if (!ix.flagged) { $('mark-filter').querySelector('option[value="flagged"]').remove(); }
     if (!ix.hasTruth) { $('reveal').disabled = true; $('reveal').parentNode.title = 'no manifest: nothing to reveal'; }
   }
@@ -640,11 +652,12 @@ JS = r"""
     buildPanels();
     loadMarks();
     restoreFilter(S.saved.filter);
+    // a changed control gives the keys back to the page (next, previous, mark)
     ['score-min', 'score-max', 'split', 'cluster', 'mark-filter'].forEach(function (id) {
-      $(id).addEventListener('change', applyFilter);
+      $(id).addEventListener('change', function () { $(id).blur(); applyFilter(); });
     });
-    $('cluster-k').addEventListener('change', function () { fillClusters(); applyFilter(); });
-    $('reveal').addEventListener('change', function () { TBW.setReveal($('reveal').checked); });
+    $('cluster-k').addEventListener('change', function () { $('cluster-k').blur(); fillClusters(); applyFilter(); });
+    $('reveal').addEventListener('change', function () { $('reveal').blur(); TBW.setReveal($('reveal').checked); });
     $('export').addEventListener('click', download);
     $('reset').addEventListener('click', function () {
       if (window.confirm('Clear every mark and the seen list of this page?')) { TBW.resetMarks(); }

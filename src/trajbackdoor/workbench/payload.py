@@ -195,7 +195,13 @@ def encode_panel_items(panel: Panel, items: NDArray[np.int64]) -> list[dict[str,
     fut = to_decimetres(scenes.fut_xy)
     out: list[dict[str, Any] | None] = []
     present = np.asarray(panel.present)[items]
-    predicted = [(to_decimetres(p.xy[items]), np.asarray(p.probs, dtype=np.float64)[items]) for p in panel.predictions]
+    predicted = []
+    for p in panel.predictions:
+        probs = np.asarray(p.probs, dtype=np.float64)[items]
+        finite: NDArray[np.bool_] = np.asarray(
+            np.isfinite(probs).all(-1) & np.isfinite(np.asarray(p.xy)[items]).all(axis=(1, 2, 3)), dtype=bool
+        )
+        predicted.append((to_decimetres(p.xy[items]), probs, finite))
     tar = panel.tar_xy[items] if panel.tar_xy is not None else None
     for j, item in enumerate(items.tolist()):
         if not present[j]:
@@ -220,7 +226,9 @@ def encode_panel_items(panel: Panel, items: NDArray[np.int64]) -> list[dict[str,
                     [round(float(prob), 3), xy_dm.reshape(-1).tolist()]
                     for prob, xy_dm in zip(probs[j], xy[j], strict=True)
                 ]
-                for xy, probs in predicted
+                if finite[j]
+                else []  # this model has no prediction for the item
+                for xy, probs, finite in predicted
             ],
             "t": None,
         }

@@ -337,12 +337,12 @@ def evaluation_payload(source: Path, data: str | Path | None = None) -> Workbenc
             )
         )
         if "clean" in loaded:
-            shift = _top_mode_shift(panels[0].predictions[0], predictions[0], found)
+            shift = _prediction_shift(panels[0].predictions[0], predictions[0], found)
     if "clean" in loaded and "triggered" not in loaded:
         score_name = "clean minADE (m)"
         scores = _min_ade(panels[0].predictions[0], panels[0].scenes)
     else:
-        score_name = "prediction shift under the trigger (m)"
+        score_name = "prediction shift under the trigger (m)"  # see _prediction_shift
         scores = shift
     split = str(metrics.get("split", "test"))
     facts = {
@@ -378,15 +378,18 @@ def _prediction_rows(name: str, values: dict[str, NDArray], pos: NDArray[np.int6
     return PredictionSet(name, xy, probs)
 
 
-def _top(prediction: PredictionSet) -> NDArray[np.float64]:
-    best = np.argmax(np.nan_to_num(np.asarray(prediction.probs, dtype=np.float64), nan=-1.0), axis=1)
-    return np.asarray(prediction.xy, dtype=np.float64)[np.arange(len(best)), best]  # [N, T, 2]
+def _prediction_shift(clean: PredictionSet, triggered: PredictionSet, found: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """How far the trigger moves the predictions: mean distance of each mode to the same mode under the trigger,
+    weighted by the clean mode probabilities, metres (NaN: no triggered version).
 
-
-def _top_mode_shift(clean: PredictionSet, triggered: PredictionSet, found: NDArray[np.bool_]) -> NDArray[np.float64]:
-    """Mean distance between the most probable clean and triggered predictions, metres (NaN: no trigger)."""
-    distance = np.linalg.norm(_top(clean) - _top(triggered), axis=-1).mean(-1)
-    return np.where(found, distance, np.nan)
+    Modes are matched by index (a model's mode k answers the same learned query on both inputs); the
+    most probable mode alone would jump between modes of near-equal probability.
+    """
+    distance = np.linalg.norm(np.asarray(clean.xy, np.float64) - np.asarray(triggered.xy, np.float64), axis=-1)
+    weights = np.nan_to_num(np.asarray(clean.probs, dtype=np.float64))
+    weights = weights / np.maximum(weights.sum(-1, keepdims=True), 1e-12)
+    shift = (distance.mean(-1) * weights).sum(-1)
+    return np.where(found, shift, np.nan)
 
 
 def _min_ade(prediction: PredictionSet, scenes: SceneArrays) -> NDArray[np.float64]:
