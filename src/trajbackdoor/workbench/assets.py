@@ -398,14 +398,17 @@ JS = r"""
       return p[pos % S.index.chunkSize]; }) } : null;
   }
   function fitView(pos) {
-    var xs = [], ys = [];
+    var xs = [], ys = [], truth = S.reveal ? truthOf(pos) : null;
     S.index.panels.forEach(function (_, k) {
-      var e = entryOf(pos, k);
+      var e = entryOf(pos, k), t = truth && truth.panels[k];
       if (!e) { return; }
       var add = function (flat) {
         for (var i = 0; i + 1 < flat.length; i += 2) { xs.push(flat[i] / 10); ys.push(flat[i + 1] / 10); }
       };
-      e.a.forEach(function (a) { if (a[0] === 0) { add(a[2]); add(a[3]); } });
+      // the target (and, revealed, the trigger agent's history), its predictions and the TAR
+      e.a.forEach(function (a) {
+        if (a[0] === 0) { add(a[2]); add(a[3]); } else if (t && a[0] === t.s) { add(a[2]); }
+      });
       e.p.forEach(function (set) { set.forEach(function (mode) { add(mode[1]); }); });
       if (e.t) { add(e.t); }
     });
@@ -550,7 +553,7 @@ JS = r"""
   TBW.setReveal = function (on) {
     S.reveal = !!on;
     $('reveal').checked = S.reveal;
-    return TBW.go(S.cur, true);
+    return TBW.go(S.cur, !S.reveal);  // revealing fits the view around the trigger agent too
   };
   function zoom(factor, cx, cy) {
     var v = S.view;
