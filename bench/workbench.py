@@ -1,6 +1,6 @@
 """Benchmark of the inspection workbench: page load and scene switch for 20,000 samples in headless Chromium.
 
-Usage: ``python bench/workbench.py [DATASET] [--samples 20000] [--turns 3] [--screenshots DIR]``.
+Usage: ``python bench/workbench.py [DATASET] [--samples 20000] [--turns 3] [--screenshots DIR] [--no-bench]``.
 
 Without a dataset, the SUMO ``demo`` preset (~20k train samples) is simulated once into
 ``$TRAJBACKDOOR_BENCH_DIR`` (default ``/tmp/trajbackdoor-bench``) and reused; it is poisoned (composite
@@ -10,15 +10,16 @@ build the payload and write the page, the page's size, then in headless Chromium
 
 - load: from navigation to the first scene drawn (``performance.now()`` in the page, the time origin
   being the navigation's start), per turn;
-- switch: from the key's handler (``TBW.next`` / ``TBW.go``) to the next frame after the new scene's
-  SVG is in the page (two ``requestAnimationFrame``), for 200 successive scenes (mostly from loaded
-  chunks, a chunk crossed every 100) and 100 random jumps (mostly a chunk not yet loaded), median,
-  95th percentile and max.
+- switch: from the key's handler (``TBW.next`` / ``TBW.go``) to the new scene's SVG in the page
+  (``TBW.timings.lastSwitchMs``), and to the second frame after it (two ``requestAnimationFrame``:
+  the scene painted), for 200 successive scenes (mostly from loaded chunks, a chunk crossed every
+  100) and 100 random jumps (mostly a chunk not yet loaded): median, 95th percentile and max.
 
-Goal: load < 2 s, switch < 100 ms. ``--screenshots DIR`` also trains a small model on the poisoned
-tiny SUMO data (and a clean one), evaluates it with ``evaluate --protocol backdoor --save-predictions
---baseline-run`` and writes ``workbench-defense.png`` (clustering) and ``workbench-evaluation.png``
-(``--no-bench``: only these).
+Goal: load < 2 s, switch < 100 ms. ``--screenshots DIR`` also trains a small AutoBot-Ego on the tiny
+SUMO data poisoned at 30 % (composite trigger, curve TAR), evaluates it with ``evaluate --protocol
+backdoor --save-predictions --baseline-run`` (the baseline: a constant-velocity run on the clean data)
+and writes ``workbench-defense.png`` (a clustering defense's output, a poisoned sample revealed) and
+``workbench-evaluation.png``; ``--no-bench``: only these, ``--work DIR`` keeps the trained runs.
 """
 
 from __future__ import annotations
