@@ -39,7 +39,7 @@ from trajbackdoor.attack.poison import poison_dataset
 from trajbackdoor.data.dataset import Dataset, load_dataset
 from trajbackdoor.defenses.runner import defend_to_directory
 from trajbackdoor.workbench.browser import Browser
-from trajbackdoor.workbench.page import page_order, write_page
+from trajbackdoor.workbench.page import DEFAULT_CHUNK_SIZE, page_order, write_page
 from trajbackdoor.workbench.payload import WorkbenchPayload
 from trajbackdoor.workbench.sources import defense_payload, load_source
 
@@ -104,7 +104,7 @@ def poisoned_copy(data: Path, out: Path, ratio: float = 0.05) -> Dataset:
     return load_dataset(out)
 
 
-def run_bench(data: Path, samples: int, turns: int, work: Path) -> None:
+def run_bench(data: Path, samples: int, turns: int, work: Path, chunk_sizes: list[int]) -> None:
     poisoned = poisoned_copy(data, work / "poisoned")
     start = time.perf_counter()
     defend_to_directory("offroad", poisoned, work / "offroad")
@@ -113,18 +113,19 @@ def run_bench(data: Path, samples: int, turns: int, work: Path) -> None:
     start = time.perf_counter()
     payload = sized(defense_payload(work / "offroad"), samples)
     payload_s = time.perf_counter() - start
-    start = time.perf_counter()
-    page = write_page(payload, work / "page")
-    write_s = time.perf_counter() - start
-    chunks = len(list((page / "data").glob("chunk-*.js")))
-    print(
-        f"payload {payload_s:.1f} s, page {write_s:.1f} s: {len(payload)} samples, {du_mb(page):.0f} MB, "
-        f"{chunks} chunks "
-        f"(index {(page / 'data' / 'index.js').stat().st_size / 1e6:.2f} MB, a chunk "
-        f"{(page / 'data' / 'chunk-00000.js').stat().st_size / 1e6:.2f} MB)"
-    )
-    print("headless Chromium (under load: 2 cores shared with other developers and a training grid):")
-    bench_page(page, turns)
+    for turn, chunk_size in enumerate(chunk_sizes):
+        start = time.perf_counter()
+        page = write_page(payload, work / f"page-{turn}-{chunk_size}", chunk_size=chunk_size)
+        write_s = time.perf_counter() - start
+        chunks = len(list((page / "data").glob("chunk-*.js")))
+        print(
+            f"payload {payload_s:.1f} s, page {write_s:.1f} s: {len(payload)} samples, {du_mb(page):.0f} MB, "
+            f"{chunks} chunks of {chunk_size} "
+            f"(index {(page / 'data' / 'index.js').stat().st_size / 1e6:.2f} MB, a chunk "
+            f"{(page / 'data' / 'chunk-00000.js').stat().st_size / 1e6:.2f} MB)"
+        )
+        print("headless Chromium (under load: 2 cores shared with other developers and a training grid):")
+        bench_page(page, turns)
 
 
 # ------------------------------------------------------------------------------ screenshots
@@ -187,6 +188,7 @@ def main() -> None:
     parser.add_argument("dataset", nargs="?", help="a dataset directory (default: the SUMO demo preset)")
     parser.add_argument("--samples", type=int, default=20000)
     parser.add_argument("--turns", type=int, default=3)
+    parser.add_argument("--chunk-sizes", default=str(DEFAULT_CHUNK_SIZE), help="comma-separated, e.g. 100,50")
     parser.add_argument("--screenshots", type=Path, help="also write the README's screenshots into this folder")
     parser.add_argument("--no-bench", action="store_true", help="only the screenshots")
     parser.add_argument("--work", type=Path, help="working folder, kept (trained runs reused); default: temporary")
@@ -195,7 +197,8 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     try:
         if not args.no_bench:
-            run_bench(simulated_dataset("demo", args.dataset), args.samples, args.turns, work)
+            sizes = [int(c) for c in args.chunk_sizes.split(",")]
+            run_bench(simulated_dataset("demo", args.dataset), args.samples, args.turns, work, sizes)
         if args.screenshots:
             screenshots(args.screenshots, work)
     finally:
