@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 from rich.console import Console
 from rich.table import Table
 
+from trajbackdoor.core.console import make_console
 from trajbackdoor.experiments.recipes import (
     data_node,
     dataset_node,
@@ -55,7 +56,9 @@ def _node_path(out: Path, node: Node, name: str) -> Path:
 
 def run_demo(out: Path, scale_name: str = "demo", jobs: int = 2, console: Console | None = None) -> Path:
     """Run the demo into ``out`` (resumable); returns the report directory."""
-    console = console or Console(width=max(132, Console().width))
+    console = console or make_console()
+    if console.is_terminal:  # the protocol table has eleven columns: wider than a default terminal's 80
+        console = Console(width=max(132, console.width))
     started = time.perf_counter()
     scale = get_scale(scale_name)
     setting = demo_setting(scale)
@@ -102,7 +105,7 @@ def run_demo(out: Path, scale_name: str = "demo", jobs: int = 2, console: Consol
 
 
 def _describe_data(clean_data: Path, poisoned_data: Path, out: Path, console: Console) -> None:
-    from trajbackdoor.data.dataset import load_dataset
+    from trajbackdoor.data.dataset import SPLITS, load_dataset
     from trajbackdoor.report.scenes import plot_dataset_scene
     from trajbackdoor.report.summary import summarize_dataset
     from trajbackdoor.report.terminal import print_dataset_summary
@@ -115,7 +118,13 @@ def _describe_data(clean_data: Path, poisoned_data: Path, out: Path, console: Co
     scene = plot_dataset_scene(clean, int(clean.split_indices("train")[0]), out / "scene.png")
     poisoned_scene = plot_dataset_scene(poisoned, int(poisoned.manifest["row"].iloc[0]), out / "scene-poisoned.png")
     console.print(f"scene plots: {scene} (clean), {poisoned_scene} (a poisoned sample: trigger and TAR)")
-    console.print(f"poisoned training samples: {len(poisoned.manifest)} of {len(clean.split_indices('train'))}")
+    split_of = clean.meta["split"].to_numpy()[poisoned.manifest["row"].to_numpy()]
+    counts = ", ".join(
+        f"{int((split_of == split).sum())} of {len(clean.split_indices(split))} {split}"
+        for split in SPLITS
+        if (split_of == split).any()
+    )
+    console.print(f"poisoned samples: {counts}")
 
 
 def _baseline_table(clean_data: Path, clean_run: Path, out: Path, console: Console) -> None:

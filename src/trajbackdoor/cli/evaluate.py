@@ -31,14 +31,14 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.evaluation.folders import METRICS_FILE, SENSITIVITY_FILE, replacing
 
-console = Console(width=max(120, Console().width))
+console = make_console()
 PROTOCOLS = ("standard", "backdoor", "sensitivity", "learning-curve", "memorisation")
 SHOWN_METRICS = (
     "minADE_1",
@@ -104,6 +104,7 @@ def register(app: CliApp) -> None:
             int | None,
             typer.Option(
                 "--limit",
+                min=1,
                 help="backdoor, sensitivity: evaluate N seeded test samples; memorisation: N per group (500)",
             ),
         ] = None,

@@ -7,10 +7,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from trajbackdoor.cli.app import CliApp
+from trajbackdoor.core.console import make_console
 
 if TYPE_CHECKING:
     from trajbackdoor.experiments.recipes import Run
@@ -66,7 +66,7 @@ def register(app: CliApp) -> None:
         from trajbackdoor.experiments.recipes import parse_models, parse_only, parse_seeds
         from trajbackdoor.experiments.runner import run_recipe
 
-        console = Console(stderr=True)
+        console = make_console(stderr=True)
         summary = run_recipe(
             recipe,
             scale,
@@ -83,7 +83,7 @@ def register(app: CliApp) -> None:
             models=parse_models(model),
             factor=factor,
         )
-        out_console = Console()
+        out_console = make_console()
         out_console.print(
             f"{recipe} ({scale}): {summary.n_runs} runs, {summary.already_done} already done, "
             f"{len(summary.completed)} completed now, {len(summary.failed)} failed; "
@@ -138,7 +138,7 @@ def register(app: CliApp) -> None:
         )
         nodes = ", ".join(f"{count} {kind}" for kind, count in sorted(summary.nodes.items())) or "no nodes"
         largest, largest_name = summary.largest_file
-        Console().print(
+        make_console().print(
             f"packed {summary.runs} finished runs, {nodes}, {summary.partials} trainings in progress into {out} "
             f"({summary.bytes / 1e6:.1f} MB, largest file {largest / 1e6:.2f} MB {largest_name}; "
             f"{summary.dropped_weights} weight files left out, {summary.dropped_bytes / 1e6:.1f} MB; "
@@ -158,7 +158,7 @@ def register(app: CliApp) -> None:
             models = {node.key for run in runs for node in run.node.walk() if node.kind == "train"}
             doc = (recipe.__doc__ or "").strip().splitlines()[0]
             table.add_row(name, str(len(runs)), str(len(models)), f"{grid_text(runs)}\n[dim]({doc})[/]")
-        Console().print(table)
+        make_console().print(table)
 
 
 def grid_text(runs: Sequence[Run]) -> str:

@@ -51,10 +51,9 @@ import numpy as np
 import pandas as pd
 import pydantic
 from numpy.typing import NDArray
-from rich.console import Console
-from rich.progress import track
 from sklearn.cluster import KMeans
 
+from trajbackdoor.core.console import plain_track
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseOptions, DefenseReport, register_defense
 
@@ -213,10 +212,7 @@ class ClusteringDefense(Defense[ClusteringOptions]):
         ks = list(range(options.k_min, options.k_max + 1))
         all_labels = np.zeros((len(ks), n), dtype=np.int64)
         entries = []
-        console = Console(stderr=True)
-        for i, k in enumerate(
-            track(ks, description="k-means", console=console, transient=True, disable=not console.is_terminal)
-        ):
+        for i, k in enumerate(plain_track(ks, "k-means")):
             labels, inertia = fit_kmeans(features, k, options.seed, options.n_init, options.max_iter, options.tol)
             all_labels[i] = labels
             entry = cluster_budgets(labels, k, is_tar, options.miss_probability, options.honest_min_share)

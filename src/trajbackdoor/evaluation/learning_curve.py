@@ -249,9 +249,12 @@ def read_curve(run_dir: str | Path) -> Any:
     """A run's ``log.csv`` as a DataFrame with its learning-curve columns; a clear error when it has none."""
     import pandas as pd
 
+    from trajbackdoor.training.log import read_log
+
     log = Path(run_dir) / "log.csv"
     if not log.exists():
         raise ModelError(f"{log}: missing (not a training run directory, or no epoch finished)")
+    read_log(log)  # a garbage log is one line naming the file, before pandas sees it
     frame = pd.read_csv(log)
     if "lc_trigger_minADE_1" not in frame.columns:
         raise ModelError(

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from trajbackdoor.core.console import plain_track
 from trajbackdoor.core.errors import ConfigError, DataError, ModelError
 from trajbackdoor.data.torch_data import ArraySource, BatchedSamples, BatchSampler, describe, source_length
 from trajbackdoor.models.base import Batch
@@ -89,10 +90,9 @@ def load_run(
     if dataset is not None:
         check_compatible(config.shapes, dataset, str(run_dir))
     checkpoint = weights_file(run_dir, weights)
-    try:
-        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises RuntimeError, UnpicklingError, EOFError, ... on corrupt files
-        raise ModelError(f"{checkpoint}: corrupt or unreadable checkpoint ({type(exc).__name__}: {exc})") from exc
+    from trajbackdoor.training.safe_load import load_weights_only
+
+    state = load_weights_only(checkpoint, "weights")  # one line on failure, without torch's advice
     if not isinstance(state, dict):
         raise ModelError(f"{checkpoint}: expected a state_dict, found {type(state).__name__}")
     model = build_model(name, kwargs)
@@ -168,6 +168,5 @@ def batched_outputs(
 def _progress(items: Iterable[Any], total: int, enabled: bool, label: str) -> Iterable[Any]:
     if not enabled:
         return items
-    from rich.progress import track
 
-    return track(items, total=total, description=label, transient=True)
+    return plain_track(items, label, total=total)

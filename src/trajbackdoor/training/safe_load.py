@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import pickle
 import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,8 @@ _REFUSED = re.compile(r"WeightsUnpickler error:\s*(.*?)(?:\.\s*Please use|\n|$)"
 def load_error(file: str | Path, exc: BaseException, what: str = "checkpoint") -> str:
     """One line for a failed ``torch.load`` of ``file``: refused content, or truncated/corrupt, no advice."""
     text = str(exc)
+    if Path(file).is_file() and not zipfile.is_zipfile(file):  # torch.save writes a zip archive: garbage is not one
+        return f"{file}: truncated or corrupt {what} (not a torch checkpoint archive)"
     refused = _REFUSED.search(text)
     if refused or "weights_only" in text:
         detail = " ".join(refused.group(1).split()) if refused else type(exc).__name__
