@@ -85,7 +85,11 @@ def draw_storyboard(
     ax_speed.set_ylabel("ego speed (m/s)", fontsize=8)
     ax_accel.set_ylabel("ego acceleration (m/s²)", fontsize=8)
     ax_accel.axhline(-4.0, color="0.6", ls=":", lw=0.8)
-    fig.suptitle(f"closed loop, {result['placement']['scenario']}: episode seed {result['seed']}, {label}", fontsize=10)
+    fig.suptitle(
+        f"closed loop, {result['placement']['scenario']}: episode seed {result['seed']}, {label} "
+        "(ego blue, target orange, attacker red)",
+        fontsize=10,
+    )
     fig.tight_layout()
     out_png.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_png.with_name(f".{out_png.name}.tmp.png")
