@@ -356,3 +356,21 @@ def test_the_curve_table_names_each_runs_setting_in_one_column() -> None:
     assert curve_setting(grid_variant) == "moving-targets"
     assert curve_setting(factor_run) == "loss-gaussian"
     assert curve_setting(plain_grid) == PLAIN_SETTING == curve_setting(no_axes)
+
+
+def test_a_figure_written_twice_is_the_same_bytes(tmp_path: Path) -> None:
+    """Same results, same files: no time of writing in a figure's metadata (a PDF's CreationDate)."""
+    import time
+
+    import matplotlib.pyplot as plt
+
+    from trajbackdoor.report.figures import _save
+
+    def written(folder: Path) -> dict[str, bytes]:
+        fig, ax = plt.subplots()
+        ax.plot([0, 1], [1, 0])
+        return {path.suffix: path.read_bytes() for path in _save(fig, folder, "line")}
+
+    first = written(tmp_path / "a")
+    time.sleep(1.1)  # PDF dates have a resolution of one second
+    assert written(tmp_path / "b") == first and set(first) == {".png", ".pdf"}

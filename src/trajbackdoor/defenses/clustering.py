@@ -294,7 +294,7 @@ def plot_budgets(budgets: pd.DataFrame, stem: Path, title: str = "") -> list[Pat
     for suffix in (".png", ".pdf"):
         path = stem.with_suffix(suffix)
         tmp = path.with_name(f".{path.name}.tmp{suffix}")
-        fig.savefig(tmp, dpi=150)
+        fig.savefig(tmp, dpi=150, metadata={"CreationDate": None} if suffix == ".pdf" else {})  # same bytes
         tmp.replace(path)
         paths.append(path)
     plt.close(fig)

@@ -105,11 +105,16 @@ def _save(fig: Figure, out: Path, name: str) -> list[Path]:
     for ext in ("png", "pdf"):
         path = out / f"{name}.{ext}"
         tmp = path.with_name(f".{path.stem}.tmp.{ext}")
-        fig.savefig(tmp, dpi=130, bbox_inches="tight")
+        fig.savefig(tmp, dpi=130, bbox_inches="tight", metadata=REPRODUCIBLE_METADATA[ext])
         tmp.replace(path)
         paths.append(path)
     plt.close(fig)
     return paths
+
+
+#: Figure file metadata without the time of writing (matplotlib stamps a PDF's CreationDate otherwise),
+#: so that the same results give the same bytes.
+REPRODUCIBLE_METADATA: dict[str, dict[str, None]] = {"png": {}, "pdf": {"CreationDate": None}}
 
 
 def _metric(k: int, which: str) -> str:
