@@ -9,5 +9,6 @@
 - :mod:`.planner`: the prediction-aware planner (IDM toward the worst predicted gap, gap acceptance);
 - :mod:`.attacker`: the composite trigger driven through SUMO, and where SUMO could not follow it;
 - :mod:`.episode`: the loop; :mod:`.metrics`: per-episode figures and bootstrap intervals;
-- :mod:`.runner`: a grid of cells x episodes on disk (resumable, one folder per episode).
+- :mod:`.runner`: a grid of cells x episodes on disk (resumable, one folder per episode);
+- :mod:`.storyboard`: bird's-eye frames of one episode with the prediction, and the ego's speed.
 """
