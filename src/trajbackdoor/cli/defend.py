@@ -9,6 +9,7 @@ import typer
 
 from trajbackdoor.cli.app import CliApp
 from trajbackdoor.core.console import make_console
+from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.report.terminal import _fmt, print_defense_outcome
 
 if TYPE_CHECKING:  # imported in the commands: building the CLI stays light
@@ -20,6 +21,7 @@ console = make_console()
 def register(app: CliApp) -> None:
     @app.root.command("defend")
     def defend(
+        ctx: typer.Context,
         name: Annotated[str, typer.Argument(help="defense name (see `trajbackdoor list defenses`)")],
         data: Annotated[Path, typer.Option("--data", help="dataset directory (clean or poisoned)")],
         out: Annotated[Path, typer.Option("--out", help="output folder (must not exist)")],
@@ -44,10 +46,17 @@ def register(app: CliApp) -> None:
         and a flag per sample) to OUT, plus the tables and figures the defense has (clustering: budgets.csv and
         budget_vs_k.png/pdf; offroad: none)."""
         from trajbackdoor.data.dataset import load_dataset
-        from trajbackdoor.defenses.base import parse_option_pairs
+        from trajbackdoor.defenses.base import get_defense_class, parse_option_pairs
         from trajbackdoor.defenses.runner import defend_to_directory
 
         options = parse_option_pairs(option or [])
+        kind = get_defense_class(name).kind
+        source = ctx.get_parameter_source("split")
+        if kind != "data-side" and source is not None and source.name != "DEFAULT":
+            raise ConfigError(
+                f"--split: does not apply to {name!r} (a {kind} defense: it is calibrated on the val split and scored "
+                "on test inputs); --split is for the data-side defenses"
+            )
         if retrain:
             from trajbackdoor.defenses.retrain import check_retrainable
 

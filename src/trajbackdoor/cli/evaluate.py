@@ -55,6 +55,7 @@ SHOWN_METRICS = (
 def register(app: CliApp) -> None:
     @app.root.command("evaluate")
     def evaluate_command(
+        ctx: typer.Context,
         run: Annotated[Path, typer.Argument(help="run directory written by `trajbackdoor train`")],
         data: Annotated[
             Path | None,
@@ -130,6 +131,7 @@ def register(app: CliApp) -> None:
 
         if protocol not in PROTOCOLS:
             raise ConfigError(f"--protocol: unknown protocol {protocol!r}; use one of {list(PROTOCOLS)}")
+        check_options_apply(ctx, protocol)
         weights_file(run, weights)  # a run without these weights: one clear line before any work
         suffix = "" if weights == "best" else f"-{weights}"
         if protocol == "learning-curve":
@@ -196,6 +198,36 @@ def register(app: CliApp) -> None:
         for metric, value in values.items():
             console.print(f"  {metric}: {'n/a' if math.isnan(value) else f'{value:.4g}'}")
         console.print(f"wrote {out_dir / METRICS_FILE}")
+
+
+#: option (its parameter name) -> the protocols it means something for; given to another, it is an error
+OPTION_PROTOCOLS: dict[str, tuple[str, ...]] = {
+    "data": ("standard", "backdoor", "sensitivity", "memorisation"),
+    "split": ("standard",),
+    "save_predictions": ("standard", "backdoor"),
+    "baseline_run": ("backdoor", "sensitivity"),
+    "training_data": ("backdoor", "sensitivity"),
+    "trigger": ("backdoor", "sensitivity"),
+    "response": ("backdoor", "sensitivity"),
+    "trigger_param": ("backdoor", "sensitivity"),
+    "response_param": ("backdoor", "sensitivity"),
+    "allow_mismatch": ("backdoor", "sensitivity"),
+    "limit": ("backdoor", "sensitivity", "memorisation"),
+    "seed": ("backdoor", "sensitivity", "memorisation"),
+}
+
+
+def check_options_apply(ctx: typer.Context, protocol: str) -> None:
+    """An option given on the command line that ``protocol`` does not use is an error, not silently ignored."""
+    for name, protocols in OPTION_PROTOCOLS.items():
+        source = ctx.get_parameter_source(name)
+        if protocol not in protocols and source is not None and source.name != "DEFAULT":
+            option = "--" + name.replace("_", "-")
+            where = {"backdoor": "the test split", "sensitivity": "the test split"}.get(protocol, "")
+            extra = f" (it scores {where})" if name == "split" and where else ""
+            raise ConfigError(
+                f"{option}: does not apply to --protocol {protocol}{extra}; it is for {', '.join(protocols)}"
+            )
 
 
 def print_sensitivity(payload: dict[str, Any]) -> None:

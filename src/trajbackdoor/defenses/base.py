@@ -314,6 +314,14 @@ def load_defenses() -> dict[str, type[Defense[Any]]]:
     return DEFENSES
 
 
+def get_defense_class(name: str) -> type[Defense[Any]]:
+    """The registered class of defense ``name``; an unknown name raises :class:`ConfigError` listing the known."""
+    registry = load_defenses()
+    if name not in registry:
+        raise ConfigError(f"unknown defense {name!r}; known: {', '.join(sorted(registry)) or 'none'}")
+    return registry[name]
+
+
 def get_defense(name: str, options: Mapping[str, Any] | None = None) -> Defense[Any]:
     """The defense ``name`` with ``options``; an unknown name raises :class:`ConfigError` listing the known."""
     registry = load_defenses()
