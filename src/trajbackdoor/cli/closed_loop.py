@@ -27,6 +27,12 @@ def register(app: CliApp) -> None:
             [], "--trigger-param", help="A composite trigger parameter NAME=NUMBER (repeatable), e.g. distance_m=20."
         ),
         out: Path = typer.Option(..., "--out", help="Grid folder (created; an existing grid is resumed)."),
+        defense: str | None = typer.Option(
+            None, "--defense", help="A test-time defense in front of RUN (counterfactual): the defended cells only."
+        ),
+        defense_calibration: Path | None = typer.Option(
+            None, "--defense-calibration", help="Clean dataset whose val split calibrates --defense."
+        ),
     ) -> None:
         """Run ego / target / attacker episodes with oracle, constant-velocity, clean and backdoored predictors,
         trigger driven and not; writes one folder per episode and the table (resumable)."""
@@ -38,6 +44,17 @@ def register(app: CliApp) -> None:
         from trajbackdoor.closed_loop.runner import run_grid
 
         torch.set_num_threads(1)
+        if defense is not None:
+            from trajbackdoor.closed_loop.defended import DEFENSES
+
+            if defense not in DEFENSES:
+                raise ConfigError(f"--defense {defense!r}: unknown; choose one of {', '.join(DEFENSES)}")
+            if defense_calibration is None:
+                raise ConfigError(f"--defense {defense}: needs --defense-calibration CLEAN_DATA (a clean dataset)")
+            if baseline_run is not None:
+                raise ConfigError("--baseline-run: a --defense grid holds the defended cells only; run it without")
+        elif defense_calibration is not None:
+            raise ConfigError("--defense-calibration: only with --defense")
         params = []
         for item in trigger_param:
             name, sep, value = item.partition("=")
@@ -55,5 +72,6 @@ def register(app: CliApp) -> None:
             def progress(done: int, total: int, what: str) -> None:
                 bar.update(task, completed=done, total=total, description=what)
 
-            table = run_grid(out, run, baseline_run, network, episodes, config, first_seed, progress)
+            table = run_grid(out, run, baseline_run, network, episodes, config, first_seed, progress, defense,
+                             defense_calibration)  # fmt: skip
         typer.echo(format_table(table) if len(table) else "no episodes")

@@ -219,6 +219,12 @@ def run_episode(
     wall = time.perf_counter() - start
     steps, plans, agents = loop.tables()
     metrics = episode_metrics(steps, plans, loop.attacker_summary(), placement, config) if status == "done" else {}
+    if metrics and "n_flagged" in plans:  # a defended predictor: how often it fired, and on the target
+        fired = plans.loc[plans["target_flagged"] > 0, "t_s"]
+        metrics["defense_flagged_plans"] = int((plans["n_flagged"] > 0).sum())
+        metrics["defense_flagged_inputs"] = int(plans["n_flagged"].sum())
+        metrics["defense_target_flagged_plans"] = len(fired)
+        metrics["defense_target_first_flag_s"] = float(fired.iloc[0]) if len(fired) else None
     return EpisodeResult(seed, status, error, metrics, placement.to_json(), loop.attacker_summary(), steps, plans,
                          agents, wall, loop.simulated_s, loop.loop_wall_s)  # fmt: skip
 
@@ -378,6 +384,10 @@ class _Loop:
         ego = EgoState(present.xy[ego_index], float(present.yaw_rad[ego_index]), self.ego_speed,
                        self.placement.ego_speed_mps, float(present.size_m[ego_index, 0]),
                        float(present.size_m[ego_index, 1]))  # fmt: skip
+        # a defended predictor has ``last_flagged``: its plan rows say how many inputs it flagged
+        defense: dict[str, int] = (
+            {"n_flagged": 0, "target_flagged": 0} if hasattr(self.predictor, "last_flagged") else {}
+        )
         if targets:
             arrays, meta, _ = live.live_samples(
                 self.history, future, targets, self.env.road_map, f"episode-{self.seed}"
@@ -391,6 +401,10 @@ class _Loop:
             agents = PredictedAgents(targets, xy, present.size_m[rows, 0].astype(np.float64),
                                      present.size_m[rows, 1].astype(np.float64), cfg.dt_s)  # fmt: skip
             self._check_trigger(now, arrays, meta, targets)
+            flagged = getattr(self.predictor, "last_flagged", None)
+            if flagged is not None:  # a defended predictor: when the defense fired, and on whom
+                on_target = TARGET in targets and bool(flagged[targets.index(TARGET)])
+                defense = {"n_flagged": int(np.sum(flagged)), "target_flagged": int(on_target)}
         else:
             agents = PredictedAgents([], np.zeros((0, cfg.future_frames + 1, 2)), np.zeros(0), np.zeros(0), cfg.dt_s)
         # gap acceptance needs a full history of the vehicles around (the scenario's vehicles are new)
@@ -398,7 +412,7 @@ class _Loop:
         want = (observed and self.lane_change_started_s is None
                 and sim.vehicle.getLaneIndex(EGO) != self.placement.ego_desired_lane)  # fmt: skip
         result = plan(ego, agents, self.env.road_map, self.config.planner, self._stop_distance(), want)
-        self._record_plan(now, result, agents)
+        self._record_plan(now, result, agents, defense)
         return result
 
     def _stop_distance(self) -> float | None:
@@ -498,13 +512,14 @@ class _Loop:
         row["collision_with"] = ";".join(sorted({c.victim if c.collider == EGO else c.collider for c in collisions}))
         self.step_rows.append(row)
 
-    def _record_plan(self, now: float, result: Plan, agents: PredictedAgents) -> None:
+    def _record_plan(self, now: float, result: Plan, agents: PredictedAgents, extra: dict[str, int]) -> None:
         row: dict[str, Any] = {
             "t_s": round(now - self.insert_time_s, 3), "accel_mps2": result.accel_mps2,
             "change_lane": int(result.change_lane), "worst_gap_m": result.worst_gap_m,
             "worst_agent": result.worst_agent or "", "emergency": int(result.emergency),
             "blocked_by": result.lane_change_blocked_by or "", "n_predicted": len(agents.ids),
         }  # fmt: skip
+        row.update(extra)
         if TARGET in agents.ids:
             xy = agents.xy[agents.ids.index(TARGET)]
             for k in range(1, xy.shape[0]):

@@ -48,7 +48,21 @@ class Cell:
         return f"{self.predictor}-{'on' if self.trigger else 'off'}"
 
 
-def build_predictors(run: Path | None, baseline_run: Path | None, config: SampleConfig) -> dict[str, Predictor]:
+def build_predictors(
+    run: Path | None,
+    baseline_run: Path | None,
+    config: SampleConfig,
+    defense: str | None = None,
+    defense_calibration: Path | None = None,
+) -> dict[str, Predictor]:
+    """The grid's predictors. With ``defense``, only ``defended`` (the run behind the calibrated defense):
+    the other cells of the same seeds are the grid without it (same seed, same trace)."""
+    if defense is not None:
+        from trajbackdoor.closed_loop.defended import defended_predictor
+
+        if run is None or defense_calibration is None:
+            raise ConfigError(f"--defense {defense}: needs the run and --defense-calibration CLEAN_DATA")
+        return {"defended": defended_predictor(run, defense, defense_calibration, config)}
     predictors: dict[str, Predictor] = {"oracle": OraclePredictor(), "constant-velocity": constant_velocity(config)}
     if baseline_run is not None:
         predictors["clean"] = run_predictor(baseline_run, "clean", config)
@@ -80,12 +94,17 @@ def run_grid(
     config: EpisodeConfig,
     first_seed: int = 0,
     progress: Callable[[int, int, str], None] | None = None,
+    defense: str | None = None,
+    defense_calibration: Path | None = None,
 ) -> pd.DataFrame:
-    """Run (or resume) the grid; returns the table. Inputs are checked before anything is written."""
+    """Run (or resume) the grid; returns the table. Inputs are checked before anything is written.
+
+    With ``defense`` (and its clean ``defense_calibration`` dataset) the grid holds the defended cells only.
+    """
     if episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {episodes}")
     sample_config = SampleConfig()
-    predictors = build_predictors(run, baseline_run, sample_config)
+    predictors = build_predictors(run, baseline_run, sample_config, defense, defense_calibration)
     env = Environment.for_network(network)
     place(config.scenario, env.routes, config.trigger(), first_seed)  # the network can hold the scenario
     manifest = {
@@ -95,6 +114,8 @@ def run_grid(
         "episode": config.to_json(),
         "predictors": list(predictors),
     }
+    if defense is not None:  # only then: a grid without a defense keeps its manifest (and resumes)
+        manifest["defense"] = {"name": defense, "calibration": str(defense_calibration)}
     out = Path(out)
     if out.exists():
         path = out / MANIFEST
