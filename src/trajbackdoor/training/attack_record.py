@@ -98,11 +98,17 @@ def training_attack_setting(run_dir: str | Path) -> AttackSetting | None:
             f"{path}: missing (the run was trained before runs recorded their data's attack setting); "
             "read it from the training data instead"
         )
-    if record["attack"] is None:
+    attack, state, where = _recorded(record, run_dir)
+    if attack is None:
         return None
-    trained_on = record.get("dataset", {}).get("path", "?")
+    return resolve_setting(attack, where, trigger_state=state)
+
+
+def _recorded(record: dict[str, Any], run_dir: str | Path) -> tuple[dict[str, Any] | None, dict[str, Any], str]:
+    """A read ``attack.json``'s attack entry, the trigger's state as arrays, and where it was read."""
     state = {name: np.asarray(value) for name, value in record.get("trigger_state", {}).items()}
-    return resolve_setting(record["attack"], f"{trained_on} (recorded in {path})", trigger_state=state)
+    where = f"{record.get('dataset', {}).get('path', '?')} (recorded in {Path(run_dir) / ATTACK_FILE})"
+    return record["attack"], state, where
 
 
 def training_attack(
@@ -129,9 +135,7 @@ def training_attack(
             )
         return recorded_attack(data), dict(data.extras), str(data.path)
     if record is not None:
-        state = {name: np.asarray(value) for name, value in record.get("trigger_state", {}).items()}
-        where = f"{record.get('dataset', {}).get('path', '?')} (recorded in {Path(run_dir) / ATTACK_FILE})"
-        return record["attack"], state, where
+        return _recorded(record, run_dir)
     path = Path(read_config(run_dir).data)
     if not path.exists():
         raise ConfigError(
