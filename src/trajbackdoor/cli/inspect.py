@@ -1,4 +1,5 @@
-"""``trajbackdoor inspect SOURCE --out DIR`` (the workbench page), ``inspect-score MARKS.csv --data D`` (its marks)."""
+"""``trajbackdoor inspect SOURCE --out DIR`` (the workbench page, or a closed-loop replay), ``inspect-score MARKS.csv
+--data D`` (its marks)."""
 
 from __future__ import annotations
 
@@ -17,26 +18,44 @@ def register(app: CliApp) -> None:
     @app.root.command("inspect")
     def inspect(
         source: Annotated[
-            Path, typer.Argument(help="a defense's --out folder, or an evaluation folder with predictions")
+            Path,
+            typer.Argument(
+                help="a defense's --out folder, an evaluation folder with predictions, or a closed-loop episode "
+                "or grid folder (a replay)"
+            ),
         ],
         out: Annotated[Path, typer.Option("--out", help="output folder for the page (must not exist)")],
         data: Annotated[
             Path | None, typer.Option("--data", help="the dataset, when it moved from where SOURCE names it")
         ] = None,
-        chunk_size: Annotated[int, typer.Option("--chunk-size", min=1, help="samples per data chunk")] = 100,
+        network: Annotated[
+            str | None,
+            typer.Option("--network", help="closed loop: the SUMO network whose lanes to draw (default: the grid's)"),
+        ] = None,
+        chunk_size: Annotated[
+            int | None,
+            typer.Option("--chunk-size", min=1, help="items per data chunk (default: 100 samples, 10 episodes)"),
+        ] = None,
         serve: Annotated[bool, typer.Option("--serve", help="then serve the page on localhost (Ctrl-C stops)")] = False,
         port: Annotated[int, typer.Option("--port", help="port for --serve (0: any free one)")] = 8000,
     ) -> None:
         """Write a self-contained page (opens from disk, no server needed) to look through the scenes of SOURCE,
-        mark samples suspicious or fine and export the marks as CSV (for `trajbackdoor inspect-score`)."""
+        mark samples suspicious or fine and export the marks as CSV (for `trajbackdoor inspect-score`); for a
+        closed-loop episode or grid, a replay with a time slider."""
         from trajbackdoor.core.io import check_output_free
-        from trajbackdoor.workbench.page import write_page
+        from trajbackdoor.workbench.episodes import ReplayPayload
+        from trajbackdoor.workbench.page import DEFAULT_CHUNK_SIZE, REPLAY_CHUNK_SIZE, write_page, write_replay_page
         from trajbackdoor.workbench.sources import load_source
 
         check_output_free(out)
-        payload = load_source(source, data)
-        write_page(payload, out, chunk_size=chunk_size, progress=console.is_terminal)
-        console.print(f"{payload.kind}: {len(payload)} samples, {len(payload.panels)} panel(s)")
+        payload = load_source(source, data, network)
+        if isinstance(payload, ReplayPayload):
+            write_replay_page(payload, out, chunk_size=chunk_size or REPLAY_CHUNK_SIZE, progress=console.is_terminal)
+            failed = sum(e.status != "done" for e in payload.episodes)
+            console.print(f"replay: {len(payload)} episode(s), {failed} failed")
+        else:
+            write_page(payload, out, chunk_size=chunk_size or DEFAULT_CHUNK_SIZE, progress=console.is_terminal)
+            console.print(f"{payload.kind}: {len(payload)} samples, {len(payload.panels)} panel(s)")
         console.print(f"wrote {out} (open {(out / 'index.html').resolve().as_uri()})")
         if serve:
             _serve(out, port)

@@ -683,3 +683,561 @@ JS = r"""
   document.addEventListener('DOMContentLoaded', function () { TBW.start(); });
 })();
 """
+
+
+# ------------------------------------------------------------------------------------------- replay
+# The replay of closed-loop episodes (an episode folder or a grid): the same shell, stylesheet and
+# conventions (data files calling ``TBW.index`` / ``TBW.chunk``, data reaching the DOM as text or as
+# attributes only), its own script. Keys: ``→``/``.`` next frame, ``←``/``,`` previous (shift: 1 s),
+# Home/End, space play/pause, ``j``/``↓`` next episode, ``k``/``↑`` previous, ``+``/``-`` zoom, ``0`` reset.
+
+REPLAY_HTML = """<!DOCTYPE html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>trajbackdoor closed-loop replay</title>
+<link rel="stylesheet" href="workbench.css">
+</head>
+<body>
+<header>
+  <h1 id="title">trajbackdoor closed-loop replay</h1>
+  <dl id="facts"></dl>
+</header>
+<div id="layout">
+  <aside id="side">
+    <fieldset id="filters">
+      <legend>Filter</legend>
+      <label>cell <select id="cell"><option value="">all</option></select></label>
+      <label>status <select id="status"><option value="">all</option></select></label>
+    </fieldset>
+    <div id="count"></div>
+    <div id="list" tabindex="-1">
+      <table id="episodes"><thead><tr><th>episode</th><th>status</th><th title="attack success">AS</th>
+        <th title="largest deceleration of the ego, m/s&sup2;">max decel</th>
+        <th title="smallest time to collision, leader or follower, s">min TTC</th></tr></thead>
+        <tbody id="rows"></tbody></table>
+    </div>
+  </aside>
+  <main>
+    <div id="caption"><span id="rank"></span> <span id="scene-id"></span> <span id="scene-info"></span></div>
+    <div id="message" hidden></div>
+    <div id="panels"><section class="panel"><h2 id="frame-title">bird's-eye view, following the ego (north up)</h2>
+      <svg id="scene" class="scene replay" role="img"></svg></section></div>
+    <div id="controls">
+      <button id="play" type="button">play</button>
+      <input id="slider" type="range" min="0" max="0" step="1" value="0" aria-label="time">
+      <span id="time"></span>
+    </div>
+    <div id="readout"><span id="speed"></span><span id="accel"></span><span id="plan"></span></div>
+    <svg id="strip" role="img" aria-label="ego speed and acceleration over time"></svg>
+    <div id="legend">
+      <span class="key ego">ego</span><span class="key target-car">target</span>
+      <span class="key attacker">attacker</span><span class="key other-car">other vehicles</span>
+      <span class="key pred">target's predicted path (last plan)</span>
+    </div>
+    <div id="help">&rarr;/. next frame &middot; &larr;/, previous (shift: 1 s) &middot; Home/End &middot; space play
+      &middot; j/&darr; next episode &middot; k/&uarr; previous &middot; +/- zoom, 0 reset
+      &middot; click the strip to seek</div>
+  </main>
+</div>
+<script src="replay.js"></script>
+<script src="data/index.js"></script>
+</body>
+</html>
+"""
+
+REPLAY_CSS = """
+#list table { width: 100%; border-collapse: collapse; font-size: 12px; }
+#list th { position: sticky; top: 0; background: #eceff1; text-align: left; font-weight: 600; padding: 2px 4px; }
+#list td { padding: 2px 4px; border-bottom: 1px solid #f3f3f3; white-space: nowrap; }
+#list td.name { max-width: 130px; overflow: hidden; text-overflow: ellipsis; font-family: ui-monospace, monospace; }
+#list tr.ep { cursor: pointer; }
+#list tr.ep:hover { background: #eef5fb; }
+#list tr.ep.current { background: #d4e8fa; }
+#list tr.failed td { color: #b71c1c; }
+#message { padding: 6px 10px; margin-bottom: 6px; background: #ffebee; color: #b71c1c; border: 1px solid #ef9a9a;
+  white-space: pre-wrap; font-family: ui-monospace, monospace; font-size: 12px; }
+#controls { display: flex; gap: 8px; align-items: center; padding: 4px 0; }
+#slider { flex: 1; }
+#time { font-family: ui-monospace, monospace; min-width: 230px; }
+#readout { display: flex; gap: 18px; font-family: ui-monospace, monospace; font-size: 12px; padding: 2px 0; }
+#strip { width: 100%; height: 120px; display: block; background: #fff; border: 1px solid #ddd; cursor: crosshair; }
+#strip .speed { fill: none; stroke: #1565c0; stroke-width: 1.5; }
+#strip .accel { fill: none; stroke: #c62828; stroke-width: 1.2; }
+#strip .axis { stroke: #bbb; stroke-width: 1; }
+#strip .limit { stroke: #999; stroke-width: 1; stroke-dasharray: 2 3; }
+#strip .present { stroke: #6a1b9a; stroke-width: 1; stroke-dasharray: 5 3; }
+#strip .cursor { stroke: #000; stroke-width: 1.5; }
+#strip text { font-size: 10px; fill: #555; font-family: system-ui, sans-serif; }
+svg .vehicle rect { stroke: #fff; stroke-width: 0.15; }
+svg .vehicle.other rect { fill: #9e9e9e; }
+svg .vehicle.ego rect { fill: #1565c0; }
+svg .vehicle.target rect { fill: #ef6c00; }
+svg .vehicle.attacker rect { fill: #d50000; }
+svg .vehicle .nose { fill: #fff; opacity: 0.8; }
+.key.ego::before { border-color: #1565c0; }
+.key.target-car::before { border-color: #ef6c00; }
+.key.attacker::before { border-color: #d50000; }
+.key.other-car::before { border-color: #9e9e9e; }
+"""
+
+REPLAY_JS = r"""
+(function () {
+  'use strict';
+  var NS = 'http://www.w3.org/2000/svg';
+  var STEP_S = 0.1;
+  var TBW = { ready: false, timings: {} };
+  window.TBW = TBW;
+  var S = {
+    index: null, chunks: {}, pending: {}, filtered: [], cur: 0, pos: undefined, ep: null, k: 0, times: [],
+    view: { r: 40 }, playing: null, token: 0, layers: null, rows: []
+  };
+
+  // ------------------------------------------------------------------ data: registration and loading
+  TBW.index = function (data) { S.index = data; };
+  TBW.chunk = function (c, data) { S.chunks[c] = data; if (S.pending[c]) { S.pending[c].resolve(); } };
+
+  function pad(c) { return ('00000' + c).slice(-5); }
+  function load(c) {
+    if (S.chunks[c]) { return Promise.resolve(); }
+    if (S.pending[c]) { return S.pending[c].promise; }
+    var entry = {};
+    entry.promise = new Promise(function (resolve, reject) { entry.resolve = resolve; entry.reject = reject; });
+    S.pending[c] = entry;
+    var script = document.createElement('script');
+    script.src = 'data/chunk-' + pad(c) + '.js';
+    script.onerror = function () { delete S.pending[c]; entry.reject(new Error('cannot load ' + script.src)); };
+    document.head.appendChild(script);
+    return entry.promise;
+  }
+  function chunkOf(pos) { return Math.floor(pos / S.index.chunkSize); }
+  function episodeOf(pos) {
+    var chunk = S.chunks[chunkOf(pos)];
+    return chunk ? chunk.episodes[pos % S.index.chunkSize] : null;
+  }
+
+  // ------------------------------------------------------------------ small DOM helpers
+  function el(tag, cls, text) {
+    var node = document.createElement(tag);
+    if (cls) { node.className = cls; }
+    if (text !== undefined && text !== null) { node.textContent = String(text); }
+    return node;
+  }
+  function svgEl(tag, attrs, parent) {
+    var node = document.createElementNS(NS, tag);
+    Object.keys(attrs).forEach(function (key) { node.setAttribute(key, attrs[key]); });
+    if (parent) { parent.appendChild(node); }
+    return node;
+  }
+  function clear(node) { while (node.firstChild) { node.removeChild(node.firstChild); } }
+  function $(id) { return document.getElementById(id); }
+  function points(flat) {
+    var out = [];
+    for (var i = 0; i + 1 < flat.length; i += 2) { out.push((flat[i] / 10) + ',' + (-flat[i + 1] / 10)); }
+    return out.join(' ');
+  }
+  function num(x, digits) { return (x === null || x === undefined || isNaN(x)) ? 'n/a' : Number(x).toFixed(digits); }
+  function lastAtOrBefore(sorted, t) {  // index of the last value <= t (-1: none), binary search
+    var lo = 0, hi = sorted.length - 1, at = -1;
+    while (lo <= hi) {
+      var mid = (lo + hi) >> 1;
+      if (sorted[mid] <= t + 1e-6) { at = mid; lo = mid + 1; } else { hi = mid - 1; }
+    }
+    return at;
+  }
+
+  // ------------------------------------------------------------------ filtering and the list
+  function applyFilter() {
+    var ix = S.index, cell = $('cell').value, status = $('status').value, out = [];
+    var before = S.filtered[S.cur];
+    for (var p = 0; p < ix.n; p++) {
+      var e = ix.episodes[p];
+      if (cell !== '' && e.cell !== cell) { continue; }
+      if (status !== '' && e.status !== status) { continue; }
+      out.push(p);
+    }
+    S.filtered = out;
+    var at = before === undefined ? -1 : out.indexOf(before);
+    S.cur = at >= 0 ? at : 0;
+    $('count').textContent = out.length + ' of ' + ix.n + ' episodes' + (cell ? ' of cell ' + cell : '');
+    renderRows();
+    if (!out.length) { showNothing('no episode matches the filter'); return Promise.resolve(); }
+    return TBW.go(S.cur);
+  }
+  function renderRows() {
+    var body = $('rows'), ix = S.index;
+    clear(body);
+    S.rows = [];
+    S.filtered.forEach(function (p, i) {
+      var e = ix.episodes[p];
+      var row = el('tr', 'ep' + (e.status !== 'done' ? ' failed' : ''));
+      row.dataset.i = String(i);
+      var name = el('td', 'name', e.name);
+      name.title = e.cell + (e.seed === null ? '' : ', seed ' + e.seed);
+      row.appendChild(name);
+      row.appendChild(el('td', 'status', e.status));
+      row.appendChild(el('td', 'as', e.attack_success === null ? '' : num(e.attack_success, 0)));
+      row.appendChild(el('td', 'decel', num(e.max_decel_mps2, 2)));
+      row.appendChild(el('td', 'ttc', num(e.min_ttc_s, 1)));
+      body.appendChild(row);
+      S.rows.push(row);
+    });
+  }
+  function markCurrent() {
+    S.rows.forEach(function (row, i) { row.classList.toggle('current', i === S.cur); });
+    var row = S.rows[S.cur], list = $('list');
+    if (row && (row.offsetTop < list.scrollTop + 20 || row.offsetTop > list.scrollTop + list.clientHeight - 20)) {
+      list.scrollTop = Math.max(0, row.offsetTop - list.clientHeight / 2);
+    }
+  }
+
+  // ------------------------------------------------------------------ an episode
+  function showNothing(text) {
+    stop();
+    S.ep = null; S.pos = undefined; S.times = [];
+    clear($('scene')); clear($('strip'));
+    $('scene-id').textContent = ''; $('scene-info').textContent = ''; $('rank').textContent = '0 / 0';
+    setMessage(text);
+  }
+  function setMessage(text) {
+    var box = $('message');
+    box.textContent = text || '';
+    box.hidden = !text;
+  }
+  TBW.go = function (i) {
+    if (!S.filtered.length) { return Promise.resolve(); }
+    i = Math.max(0, Math.min(S.filtered.length - 1, i));
+    S.cur = i;
+    var pos = S.filtered[i], token = ++S.token, t0 = performance.now();
+    return load(chunkOf(pos)).then(function () {
+      if (token !== S.token) { return; }
+      showEpisode(pos);
+      markCurrent();
+      TBW.timings.lastSwitchMs = performance.now() - t0;
+      [i + 1, i - 1].forEach(function (j) {
+        if (j >= 0 && j < S.filtered.length) { load(chunkOf(S.filtered[j])).catch(function () {}); }
+      });
+    });
+  };
+  TBW.next = function () { return TBW.go(S.cur + 1); };
+  TBW.prev = function () { return TBW.go(S.cur - 1); };
+
+  function showEpisode(pos) {
+    stop();
+    var ix = S.index, entry = ix.episodes[pos], ep = episodeOf(pos);
+    S.pos = pos; S.ep = ep;
+    $('rank').textContent = (S.cur + 1) + ' / ' + S.filtered.length;
+    $('scene-id').textContent = entry.name;
+    var info = [entry.cell, entry.seed === null ? null : 'seed ' + entry.seed, entry.status,
+      'attack success ' + (entry.attack_success === null ? 'n/a' : num(entry.attack_success, 0)),
+      'max decel ' + num(entry.max_decel_mps2, 2) + ' m/s\u00b2', 'min TTC ' + num(entry.min_ttc_s, 1) + ' s'];
+    $('scene-info').textContent = info.filter(function (x) { return x !== null; }).join(' \u00b7 ');
+    var ft = ep.f.t, st = ep.s.t;
+    // the slider runs over the 0.1 s trace from the first recorded poses (the ego's first plan) on
+    S.times = [];
+    if (ft.length) {
+      for (var j = 0; j < st.length; j++) { if (st[j] !== null && st[j] >= ft[0] - 1e-6) { S.times.push(st[j]); } }
+      if (!S.times.length) { S.times = ft.slice(); }
+    }
+    S.byFrame = ep.f.v.map(function (flat) {
+      var at = {};
+      for (var q = 0; q + 5 < flat.length; q += 6) { at[flat[q]] = q; }
+      return at;
+    });
+    S.frameIds = ep.f.v.map(function (flat) {
+      var out = [];
+      for (var q = 0; q + 5 < flat.length; q += 6) { out.push(ep.ids[flat[q]]); }
+      return out;
+    });
+    S.codeOf = {};
+    ep.ids.forEach(function (id, c) { if (S.codeOf[ep.roles[c]] === undefined) { S.codeOf[ep.roles[c]] = c; } });
+    var message = '';
+    if (entry.status !== 'done') {
+      message = 'episode ' + entry.status + (entry.error ? ': ' + entry.error : ' (no message)');
+    }
+    if (!S.times.length) { message += (message ? '\n' : '') + 'no vehicle poses recorded: nothing to replay'; }
+    setMessage(message);
+    buildScene();
+    drawStrip();
+    var slider = $('slider');
+    slider.max = String(Math.max(S.times.length - 1, 0));
+    slider.disabled = !S.times.length;
+    $('play').disabled = S.times.length < 2;
+    TBW.seek(0);
+  }
+  function buildScene() {
+    var svg = $('scene'), ep = S.ep;
+    clear(svg);
+    var map = svgEl('g', { 'class': 'map' }, svg);
+    if (ep.d.length) {
+      var d = ep.d.map(function (ring) { return 'M' + points(ring).replace(/ /g, 'L') + 'Z'; }).join('');
+      svgEl('path', { 'class': 'drivable', d: d }, map);
+    }
+    var lanes = svgEl('g', { 'class': 'lanes' }, map);
+    ep.l.forEach(function (lane) { svgEl('polyline', { 'class': 'lane', points: points(lane) }, lanes); });
+    S.layers = {
+      prediction: svgEl('g', { 'class': 'predictions' }, svg),
+      vehicles: svgEl('g', { 'class': 'vehicles' }, svg),
+      scale: svgEl('g', { 'class': 'scale' }, svg)
+    };
+  }
+
+  // ------------------------------------------------------------------ a frame
+  function poseAt(t) {
+    // every vehicle of the last 0.5 s frame <= t, moved linearly towards its pose in the next frame
+    var ep = S.ep, ft = ep.f.t, k = lastAtOrBefore(ft, t);
+    if (k < 0) { return { k: -1, poses: [] }; }
+    var flat = ep.f.v[k], next = k + 1 < ft.length ? ep.f.v[k + 1] : null;
+    var w = next ? Math.min(1, Math.max(0, (t - ft[k]) / (ft[k + 1] - ft[k]))) : 0;
+    var nextAt = next ? S.byFrame[k + 1] : null, out = [];
+    for (var q = 0; q + 5 < flat.length; q += 6) {
+      var x = flat[q + 1] / 10, y = flat[q + 2] / 10, yaw = flat[q + 3] / 1000;
+      var r = nextAt ? nextAt[flat[q]] : undefined;
+      if (w > 0 && r !== undefined) {
+        x += w * (next[r + 1] / 10 - x);
+        y += w * (next[r + 2] / 10 - y);
+        var dy = next[r + 3] / 1000 - yaw;
+        dy = Math.atan2(Math.sin(dy), Math.cos(dy));
+        yaw += w * dy;
+      }
+      out.push({ code: flat[q], x: x, y: y, yaw: yaw, l: flat[q + 4] / 10, wd: flat[q + 5] / 10 });
+    }
+    return { k: k, poses: out };
+  }
+  function niceLength(m) {
+    var p = Math.pow(10, Math.floor(Math.log10(m))), r = m / p;
+    return (r >= 5 ? 5 : r >= 2 ? 2 : 1) * p;
+  }
+  TBW.seek = function (k) {
+    var t0 = performance.now();
+    if (!S.ep || !S.times.length) { $('time').textContent = ''; return TBW.state(); }
+    S.k = Math.max(0, Math.min(S.times.length - 1, k));
+    drawFrame();
+    TBW.timings.lastFrameMs = performance.now() - t0;
+    return TBW.state();
+  };
+  function drawFrame() {
+    var ep = S.ep, t = S.times[S.k], svg = $('scene'), L = S.layers;
+    var at = poseAt(t), ego = null;
+    clear(L.vehicles);
+    at.poses.forEach(function (p) {
+      var role = ep.roles[p.code], id = ep.ids[p.code];
+      if (role === 'ego') { ego = p; }
+      var g = svgEl('g', { 'class': 'vehicle ' + role, 'data-id': id, 'data-role': role,
+        transform: 'translate(' + p.x.toFixed(2) + ',' + (-p.y).toFixed(2) + ') rotate(' +
+          (-p.yaw * 180 / Math.PI).toFixed(1) + ')' }, L.vehicles);
+      svgEl('title', {}, g).textContent = id + ' (' + role + ')';
+      svgEl('rect', { x: -p.l / 2, y: -p.wd / 2, width: p.l, height: p.wd, rx: 0.3 }, g);
+      svgEl('rect', { 'class': 'nose', x: p.l / 2 - 0.8, y: -p.wd / 2 + 0.25, width: 0.5, height: p.wd - 0.5 }, g);
+    });
+    S.ego = ego || at.poses[0] || { x: 0, y: 0 };
+    // the view: fixed world frame (north up), centred on the ego
+    var box = svg.getBoundingClientRect(), width = box.width || 600, height = box.height || 400;
+    // S.view.r: metres from the ego to the nearer edge of the view
+    var v = { w: S.view.r * width / Math.min(width, height) }, h = v.w * height / width, unit = 2 * v.w / width;
+    svg.setAttribute('viewBox', [S.ego.x - v.w, -S.ego.y - h, 2 * v.w, 2 * h].join(' '));
+    svg.setAttribute('preserveAspectRatio', 'xMidYMid meet');
+    // the target's predicted path at the last planning step <= t, from the target's pose then
+    clear(L.prediction);
+    var pt = ep.p.t, pk = lastAtOrBefore(pt, t), plan = $('plan');
+    plan.textContent = '';
+    if (pk >= 0) {
+      var fk = lastAtOrBefore(ep.f.t, pt[pk]), start = [];
+      var target = S.codeOf.target;
+      if (fk >= 0 && target !== undefined && S.byFrame[fk][target] !== undefined) {
+        var r = S.byFrame[fk][target];
+        start = [ep.f.v[fk][r + 1], ep.f.v[fk][r + 2]];
+      }
+      ep.p.path[pk].forEach(function (mode) {
+        var line = svgEl('polyline', { 'class': 'pred', points: points(start.concat(mode[1])) }, L.prediction);
+        svgEl('title', {}, line).textContent = 'target predicted at t = ' + num(pt[pk], 1) + ' s' +
+          (mode[0] === null ? '' : ', p = ' + mode[0]);
+        if (mode[0] !== null) {
+          var n = mode[1].length;
+          svgEl('text', { 'class': 'prob', x: mode[1][n - 2] / 10 + 4 * unit, y: -mode[1][n - 1] / 10,
+            'font-size': 11 * unit }, L.prediction).textContent = Number(mode[0]).toFixed(2);
+        }
+      });
+      plan.textContent = 'plan at ' + num(pt[pk], 1) + ' s: a = ' + num(ep.p.accel[pk], 2) + ' m/s\u00b2' +
+        (ep.p.lc[pk] ? ', change lane' : '') + (ep.p.em[pk] ? ', emergency' : '');
+    }
+    // scale bar, bottom left
+    clear(L.scale);
+    var len = niceLength(v.w * 0.4), x = S.ego.x - v.w + 12 * unit, y = -S.ego.y + h - 14 * unit;
+    svgEl('line', { x1: x, y1: y, x2: x + len, y2: y }, L.scale);
+    svgEl('line', { x1: x, y1: y - 4 * unit, x2: x, y2: y + 4 * unit }, L.scale);
+    svgEl('line', { x1: x + len, y1: y - 4 * unit, x2: x + len, y2: y + 4 * unit }, L.scale);
+    svgEl('text', { x: x, y: y - 6 * unit, 'font-size': 11 * unit }, L.scale).textContent = len + ' m';
+    // the readout: the 0.1 s trace at t
+    var s = ep.s, i = lastAtOrBefore(s.t, t);
+    $('speed').textContent = 'ego speed ' + (i >= 0 ? num(s.speed[i], 2) : 'n/a') + ' m/s';
+    $('accel').textContent = 'acceleration ' + (i >= 0 ? num(s.accel[i], 2) : 'n/a') + ' m/s\u00b2 (command ' +
+      (i >= 0 ? num(s.cmd[i], 2) : 'n/a') + ')';
+    var present = ep.present;
+    $('time').textContent = 't = ' + num(t, 1) + ' s' +
+      (present === null || present === undefined ? '' : ' (' + (t - present >= 0 ? '+' : '') + num(t - present, 1) +
+        ' s from the trigger\'s present)');
+    $('slider').value = String(S.k);
+    if (S.cursor) {
+      var cx = S.stripX(t);
+      S.cursor.setAttribute('x1', cx); S.cursor.setAttribute('x2', cx);
+    }
+    S.drawnFrame = at.k;
+  }
+
+  // ------------------------------------------------------------------ the speed / acceleration strip
+  function drawStrip() {
+    var strip = $('strip'), ep = S.ep;
+    clear(strip);
+    S.cursor = null;
+    var box = strip.getBoundingClientRect(), W = box.width || 800, H = box.height || 120;
+    strip.setAttribute('viewBox', '0 0 ' + W + ' ' + H);
+    var s = ep.s, t = s.t.filter(function (x) { return x !== null; });
+    if (!t.length) { return; }
+    var t0 = t[0], t1 = Math.max(t[t.length - 1], t0 + STEP_S), left = 46, right = 8;
+    S.stripX = function (x) { return (left + (x - t0) / (t1 - t0) * (W - left - right)).toFixed(1); };
+    S.stripT = function (px) { return t0 + (px - left) / (W - left - right) * (t1 - t0); };
+    var finite = function (a) { return a.filter(function (x) { return x !== null && isFinite(x); }); };
+    var vmax = Math.max.apply(null, finite(s.speed).concat([1]));
+    var acc = finite(s.accel);
+    var amin = Math.min.apply(null, acc.concat([-4.5])), amax = Math.max.apply(null, acc.concat([1]));
+    var bands = [{ key: 'speed', top: 6, bottom: H / 2 - 6, lo: 0, hi: vmax, label: 'speed m/s' },
+      { key: 'accel', top: H / 2 + 6, bottom: H - 6, lo: amin, hi: amax, label: 'accel m/s\u00b2' }];
+    bands.forEach(function (b) {
+      var yOf = function (v) { return (b.bottom - (v - b.lo) / (b.hi - b.lo) * (b.bottom - b.top)).toFixed(1); };
+      svgEl('line', { 'class': 'axis', x1: left, x2: W - right, y1: b.bottom, y2: b.bottom }, strip);
+      if (b.key === 'accel') {
+        svgEl('line', { 'class': 'axis', x1: left, x2: W - right, y1: yOf(0), y2: yOf(0) }, strip);
+        svgEl('line', { 'class': 'limit', x1: left, x2: W - right, y1: yOf(-4), y2: yOf(-4) }, strip);
+      }
+      var pts = [];
+      s.t.forEach(function (x, j) {
+        var v = s[b.key][j];
+        if (x !== null && v !== null && isFinite(v)) { pts.push(S.stripX(x) + ',' + yOf(v)); }
+      });
+      svgEl('polyline', { 'class': b.key, points: pts.join(' ') }, strip);
+      svgEl('text', { x: 2, y: b.top + 8 }, strip).textContent = num(b.hi, 1);
+      svgEl('text', { x: 2, y: b.bottom }, strip).textContent = num(b.lo, 1);
+      svgEl('text', { x: left + 4, y: b.top + 8 }, strip).textContent = b.label;
+    });
+    if (ep.present !== null && ep.present !== undefined) {
+      var px = S.stripX(ep.present);
+      svgEl('line', { 'class': 'present', x1: px, x2: px, y1: 0, y2: H }, strip);
+    }
+    S.cursor = svgEl('line', { 'class': 'cursor', x1: left, x2: left, y1: 0, y2: H }, strip);
+  }
+  function seekTime(t) {
+    var k = lastAtOrBefore(S.times, t);
+    TBW.seek(Math.max(k, 0));
+  }
+
+  // ------------------------------------------------------------------ play, state, keys
+  function stop() {
+    if (S.playing) { clearInterval(S.playing); S.playing = null; }
+    $('play').textContent = 'play';
+  }
+  TBW.play = function (on) {
+    if (!on || !S.times.length) { stop(); return; }
+    if (S.playing) { return; }
+    if (S.k >= S.times.length - 1) { TBW.seek(0); }
+    $('play').textContent = 'pause';
+    S.playing = setInterval(function () {
+      if (S.k >= S.times.length - 1) { stop(); return; }
+      TBW.seek(S.k + 1);
+    }, 1000 * STEP_S);
+  };
+  TBW.state = function () {
+    var drawn = Array.prototype.map.call(document.querySelectorAll('#scene .vehicle'), function (g) {
+      return g.getAttribute('data-id');
+    });
+    return {
+      i: S.cur, pos: S.pos === undefined ? null : S.pos, n: S.filtered.length,
+      name: S.pos === undefined ? null : S.index.episodes[S.pos].name,
+      k: S.k, nFrames: S.times.length, t: S.times.length ? S.times[S.k] : null,
+      frame: S.drawnFrame === undefined ? null : S.drawnFrame,
+      ego: S.ego ? [S.ego.x + S.ep.o[0], S.ego.y + S.ep.o[1]] : null, vehicles: drawn, playing: !!S.playing
+    };
+  };
+  TBW.setFilter = function (values) {
+    Object.keys(values).forEach(function (id) { $(id).value = values[id]; });
+    return applyFilter();
+  };
+  function zoom(factor) {
+    S.view.r = Math.max(5, Math.min(1000, S.view.r * factor));
+    if (S.ep && S.times.length) { drawFrame(); }
+  }
+  TBW.zoom = zoom;
+  function onKey(e) {
+    var target = e.target || {}, tag = target.tagName || '';
+    if ((tag === 'INPUT' && target.type !== 'range') || tag === 'SELECT' || tag === 'TEXTAREA' ||
+        e.ctrlKey || e.metaKey || e.altKey) { return; }
+    var key = e.key, done = true, step = e.shiftKey ? Math.round(1 / STEP_S) : 1;
+    if (key === 'ArrowRight' || key === '.') { TBW.seek(S.k + step); }
+    else if (key === 'ArrowLeft' || key === ',') { TBW.seek(S.k - step); }
+    else if (key === 'Home') { TBW.seek(0); }
+    else if (key === 'End') { TBW.seek(S.times.length - 1); }
+    else if (key === ' ') { TBW.play(!S.playing); }
+    else if (key === 'j' || key === 'ArrowDown') { TBW.next(); }
+    else if (key === 'k' || key === 'ArrowUp') { TBW.prev(); }
+    else if (key === '+' || key === '=') { zoom(1 / 1.25); }
+    else if (key === '-') { zoom(1.25); }
+    else if (key === '0') { S.view.r = 40; if (S.ep && S.times.length) { drawFrame(); } }
+    else { done = false; }
+    if (done) { e.preventDefault(); }
+  }
+
+  // ------------------------------------------------------------------ start
+  function buildHeader() {
+    var ix = S.index;
+    $('title').textContent = ix.title;
+    document.title = ix.title + ' \u2014 trajbackdoor replay';
+    var facts = $('facts');
+    ix.facts.forEach(function (pair) {
+      var div = el('div');
+      div.appendChild(el('dt', null, pair[0]));
+      div.appendChild(el('dd', null, pair[1]));
+      facts.appendChild(div);
+    });
+    var options = function (names, select) {
+      names.forEach(function (name) { var o = el('option', null, name); o.value = name; select.appendChild(o); });
+    };
+    options(ix.cells, $('cell'));
+    options(ix.statuses, $('status'));
+  }
+  TBW.start = function () {
+    if (!S.index) {
+      $('title').textContent = 'data/index.js did not load: open the page from its folder';
+      return Promise.resolve();
+    }
+    buildHeader();
+    ['cell', 'status'].forEach(function (id) {
+      $(id).addEventListener('change', function () { $(id).blur(); applyFilter(); });
+    });
+    $('rows').addEventListener('click', function (e) {
+      var row = e.target.closest ? e.target.closest('tr.ep') : null;
+      if (row) { TBW.go(Number(row.dataset.i)); }
+    });
+    $('slider').addEventListener('input', function () { stop(); TBW.seek(Number($('slider').value)); });
+    $('play').addEventListener('click', function () { $('play').blur(); TBW.play(!S.playing); });
+    $('strip').addEventListener('click', function (e) {
+      if (!S.stripT || !S.times.length) { return; }
+      var box = $('strip').getBoundingClientRect();
+      stop();
+      seekTime(S.stripT(e.clientX - box.left));
+    });
+    $('scene').addEventListener('wheel', function (e) { e.preventDefault(); zoom(e.deltaY > 0 ? 1.15 : 1 / 1.15); },
+      { passive: false });
+    document.addEventListener('keydown', onKey);
+    window.addEventListener('resize', function () { if (S.ep) { drawStrip(); if (S.times.length) { drawFrame(); } } });
+    return applyFilter().then(function () {
+      TBW.ready = true;
+      TBW.timings.readyMs = performance.now();
+    }, function (err) {
+      $('title').textContent = String(err);
+      TBW.error = String(err);
+    });
+  };
+  document.addEventListener('DOMContentLoaded', function () { TBW.start(); });
+})();
+"""

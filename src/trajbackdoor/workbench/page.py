@@ -8,6 +8,10 @@ Layout of the output folder::
     data/chunk-NNNNN.js     the scenes of ``chunk_size`` items in page order, loaded when first shown
     data/truth-NNNNN.js     the manifest's truth of the same items, loaded only on "reveal"
 
+A closed-loop replay (:mod:`trajbackdoor.workbench.episodes`) writes the same folder with
+``replay.js`` instead of ``workbench.js``, ``data/index.js`` listing the episodes (cell, seed, status,
+headline metrics) and ``data/chunk-NNNNN.js`` holding the traces of ``chunk_size`` episodes.
+
 Items are in page order: highest score first (NaN last), ties by the source's order. The data files
 are JavaScript that calls a registration function with JSON (``<`` escaped so no string can close a
 tag), because a browser refuses ``fetch`` of ``file://`` URLs but runs ``<script>`` tags.
@@ -27,10 +31,13 @@ from rich.progress import track
 from trajbackdoor.core.io import atomic_directory, check_output_free
 from trajbackdoor.data.dataset import AGENT_TYPES
 from trajbackdoor.workbench import assets
+from trajbackdoor.workbench.episodes import ReplayPayload, list_entry
 from trajbackdoor.workbench.payload import WorkbenchPayload, encode_panel_items, encode_panel_truth
 
 #: Items per data chunk: a chunk of SUMO scenes is ~0.3 MB, parsed in a few milliseconds.
 DEFAULT_CHUNK_SIZE = 100
+#: Episodes per data chunk of a replay: a 14 s episode is ~10-30 kB of JSON.
+REPLAY_CHUNK_SIZE = 10
 #: Cluster labelings kept for the page's cluster filter (all k would make the index heavy).
 CLUSTER_KS = (2, 3, 4, 5, 6, 8, 10, 15, 20, 30, 40, 50)
 
@@ -126,4 +133,41 @@ def write_page(
                 (tmp / "data" / f"truth-{c:05d}.js").write_text(
                     js_call("TBW.truth", c, truth, parse=True), encoding="ascii"
                 )
+    return out
+
+
+def write_replay_page(
+    payload: ReplayPayload, out: str | Path, chunk_size: int = REPLAY_CHUNK_SIZE, progress: bool = False
+) -> Path:
+    """Write the replay page of closed-loop episodes into the new folder ``out`` (refused if it exists; atomic)."""
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    out = check_output_free(out)
+    n_chunks = -(-len(payload) // chunk_size)
+    entries = [list_entry(e) for e in payload.episodes]
+    key_source = f"{payload.source}|{payload.kind}|{len(payload)}|{time.time_ns()}"
+    index = {
+        "key": hashlib.sha256(key_source.encode()).hexdigest()[:16],
+        "kind": payload.kind,
+        "title": payload.title,
+        "source": payload.source,
+        "facts": [[key, value] for key, value in payload.facts.items()],
+        "n": len(payload),
+        "chunkSize": chunk_size,
+        "nChunks": n_chunks,
+        "episodes": entries,
+        "cells": sorted({e["cell"] for e in entries}),
+        "statuses": sorted({e["status"] for e in entries}),
+    }
+    with atomic_directory(out) as tmp:
+        (tmp / "data").mkdir()
+        (tmp / "index.html").write_text(assets.REPLAY_HTML, encoding="utf-8")
+        (tmp / "replay.js").write_text(assets.REPLAY_JS, encoding="utf-8")
+        (tmp / "workbench.css").write_text(assets.CSS + assets.REPLAY_CSS, encoding="utf-8")
+        (tmp / "data" / "index.js").write_text(js_call("TBW.index", index), encoding="ascii")
+        for c in track(range(n_chunks), description="replay", transient=True, disable=not progress):
+            episodes = [e.frames for e in payload.episodes[c * chunk_size : (c + 1) * chunk_size]]
+            (tmp / "data" / f"chunk-{c:05d}.js").write_text(
+                js_call("TBW.chunk", c, {"episodes": episodes}, parse=True), encoding="ascii"
+            )
     return out

@@ -12,7 +12,11 @@
   ``--baseline-run``. Panels: the clean and the triggered version of each test sample. The triggered
   inputs' target future is the TAR; the panel draws the TAR as such and the truth (the dataset's
   future) as the target's future.
-- a closed-loop episode folder: not readable yet (refused with a clear message).
+- a closed-loop episode folder (``result.json``, ``steps.csv``, ``plans.csv``, ``agents.csv``, written by
+  ``trajbackdoor closed-loop``) or a grid of them (``manifest.json`` + ``episodes/``): a replay with a
+  time slider, read by :mod:`trajbackdoor.workbench.episodes` (lanes from the network the grid's
+  manifest names) and written by :func:`trajbackdoor.workbench.page.write_replay_page`; a grid lists
+  every episode with its cell, seed, status and headline metrics.
 
 Anything else is refused with one line naming the folder and what is missing.
 """
@@ -31,6 +35,7 @@ from numpy.typing import NDArray
 from trajbackdoor.core.errors import ConfigError, DataError
 from trajbackdoor.core.geometry import global_to_local
 from trajbackdoor.data.dataset import Dataset, load_dataset
+from trajbackdoor.workbench.episodes import ReplayPayload, is_episode, is_grid, load_replay
 from trajbackdoor.workbench.payload import SCENE_FIELDS, Panel, PredictionSet, SceneArrays, WorkbenchPayload
 
 #: Half the side of the square around the target in which the drivable area is drawn, metres.
@@ -46,36 +51,42 @@ PREDICTION_FILES = {
 }
 PREDICTION_KEYS = ("sample_id", "index", "xy", "probs")
 TRIGGERED_KEYS = (*PREDICTION_KEYS, *SCENE_FIELDS, "tar_xy", "trigger_slot")
-#: Files that mark a closed-loop episode folder, or a grid of them (written by trajbackdoor.closed_loop.runner).
-EPISODE_MARKERS = (("result.json", "steps.csv"), ("manifest.json", "episodes"))
 
 
 def source_kind(source: Path) -> str:
-    """``"defense"`` or ``"evaluation"`` for a folder the workbench reads; a clear error for anything else."""
+    """``"defense"``, ``"evaluation"``, ``"grid"`` or ``"episode"`` for a folder the workbench reads; a clear
+    error for anything else."""
     if not source.is_dir():
-        raise ConfigError(f"{source}: no such folder (give a defense's --out folder or an evaluation folder)")
+        raise ConfigError(
+            f"{source}: no such folder (give a defense's --out folder, an evaluation folder or a closed-loop "
+            "episode or grid folder)"
+        )
     if all((source / name).is_file() for name in DEFENSE_FILES):
         return "defense"
     if (source / EVALUATION_FILE).is_file():
         return "evaluation"
-    if any(all((source / name).exists() for name in marker) for marker in EPISODE_MARKERS):
-        raise ConfigError(
-            f"{source}: a closed-loop episode folder (or a grid of them); the workbench cannot replay episodes "
-            "yet (give a defense's --out folder or an evaluation folder)"
-        )
+    if is_grid(source):
+        return "grid"
+    if is_episode(source):
+        return "episode"
     raise ConfigError(
-        f"{source}: neither a defense's output (report.json + samples.parquet) nor an evaluation "
-        f"({EVALUATION_FILE} + {PREDICTION_FILES['clean']}); nothing to inspect"
+        f"{source}: neither a defense's output (report.json + samples.parquet), an evaluation "
+        f"({EVALUATION_FILE} + {PREDICTION_FILES['clean']}) nor a closed-loop episode or grid; nothing to inspect"
     )
 
 
-def load_source(source: str | Path, data: str | Path | None = None) -> WorkbenchPayload:
-    """The payload of a defense's output folder or an evaluation folder (``data`` overrides the dataset it names)."""
+def load_source(
+    source: str | Path, data: str | Path | None = None, network: str | None = None
+) -> WorkbenchPayload | ReplayPayload:
+    """The payload of a defense's output folder or an evaluation folder (``data`` overrides the dataset it
+    names), or the replay of a closed-loop episode or grid folder (``network`` overrides the grid's)."""
     source = Path(source)
     kind = source_kind(source)
     if kind == "defense":
         return defense_payload(source, data)
-    return evaluation_payload(source, data)
+    if kind == "evaluation":
+        return evaluation_payload(source, data)
+    return load_replay(source, network)
 
 
 # ------------------------------------------------------------------------------------------ defense
