@@ -1,5 +1,5 @@
 """The toolkit's node kinds: dataset, poison, train, protocol, offroad, clustering, defense, defense-control,
-effect, qualitative.
+effect, qualitative, closed-loop.
 
 Each is a thin adapter from a node config to the library call that does the work (SUMO simulation,
 :func:`trajbackdoor.attack.poison_dataset`, :func:`trajbackdoor.training.trainer.train`, the evaluation
@@ -243,3 +243,67 @@ def qualitative_kind(ctx: NodeContext) -> dict[str, Any]:
         out=ctx.workdir / "scenes.npz",
     )
     return {"scenes": "scenes.npz", "dataset_path": str(ctx.inputs["dataset"].file("dataset")), **summary}
+
+
+# ------------------------------------------------------------------------------------- closed loop
+
+
+@register_kind("closed-loop")
+def closed_loop_kind(ctx: NodeContext) -> dict[str, Any]:
+    """The closed-loop grid (:func:`trajbackdoor.closed_loop.runner.run_grid`) of the node's backdoored and clean
+    models into ``grid/`` (and, with a ``defense``, the defended cells into ``defended/``, the same seeds).
+
+    The node's work directory is kept between attempts (``tasks.RESUMABLE_KINDS``) and the closed-loop runner
+    skips the episodes it finds done, so a killed grid resumes where it stopped. The record: one block per
+    cell (``<predictor>/<on|off>``: episodes, failed, and the mean, ``_lo`` and ``_hi`` of the bootstrap 95 %
+    interval of each metric of ``closed_loop.metrics.TABLE_METRICS`` plus ``hard_brake_share``), and the files.
+    """
+    import pandas as pd
+
+    from trajbackdoor.closed_loop.episode import EpisodeConfig
+    from trajbackdoor.closed_loop.metrics import format_table, summary_table
+    from trajbackdoor.closed_loop.runner import CSV_FLOAT_FORMAT, collect, run_grid
+
+    c = ctx.config
+    config = EpisodeConfig(scenario=str(c["scenario"]), **dict(c.get("episode", {})))
+    model, baseline = ctx.inputs["model"].file("run"), ctx.inputs["baseline"].file("run")
+    network, episodes, first_seed = str(c["network"]), int(c["episodes"]), int(c.get("first_seed", 0))
+    grids = ["grid"]
+    run_grid(ctx.workdir / "grid", model, baseline, network, episodes, config, first_seed)
+    if c.get("defense"):
+        calibration = ctx.inputs["calibration"].file("dataset")
+        run_grid(ctx.workdir / "defended", model, None, network, episodes, config, first_seed, None,
+                 str(c["defense"]), calibration)  # fmt: skip
+        grids.append("defended")
+    frame = pd.concat([collect(ctx.workdir / grid) for grid in grids], ignore_index=True)
+    frame.to_csv(ctx.workdir / "results.csv", index=False, float_format=CSV_FLOAT_FORMAT)
+    table = closed_loop_table(frame)
+    (ctx.workdir / "table.md").write_text(format_table(summary_table(frame)) + "\n")
+    blocks = {f"{row.pop('predictor')}/{row.pop('trigger')}": _scalars(row) for row in table.to_dict("records")}
+    return {
+        "grids": grids,
+        "results": "results.csv",
+        "table": "table.md",
+        "network": network,
+        "scenario": config.scenario,
+        "episodes": episodes,
+        "blocks": blocks,
+    }
+
+
+def closed_loop_table(frame: Any) -> Any:
+    """Per cell: ``closed_loop.metrics.summary_table`` (the time lost against the oracle of the same seed) with the
+    episodes that failed and the share of episodes with a hard brake (mean and bootstrap interval)."""
+    import pandas as pd
+
+    from trajbackdoor.closed_loop.metrics import bootstrap_interval, summary_table
+
+    done = frame[frame["status"] == "done"]
+    table = summary_table(frame)
+    extra = []
+    for (predictor, trigger), group in frame.groupby(["predictor", "trigger"], sort=False):
+        ok = done[(done["predictor"] == predictor) & (done["trigger"] == trigger)]
+        mean, lo, hi = bootstrap_interval((ok["hard_brakes"].to_numpy() > 0).astype(float) if len(ok) else [])
+        extra.append({"predictor": predictor, "trigger": trigger, "failed": int((group["status"] != "done").sum()),
+                      "hard_brake_share": mean, "hard_brake_share_lo": lo, "hard_brake_share_hi": hi})  # fmt: skip
+    return table.merge(pd.DataFrame(extra), on=["predictor", "trigger"], how="outer")

@@ -502,8 +502,90 @@ def factors(scale: Scale) -> list[Run]:
     return runs
 
 
+@dataclass(frozen=True)
+class ClosedLoopSetting:
+    """The ``closed-loop`` recipe at one scale: which backdoored model drives in the loop, where, how often.
+
+    The backdoored model is composite/brake at ``ratio`` with the factor ``factor`` of :data:`FACTORS`
+    (``reference``: none), trained with seed ``model_seed``; the clean model is the scale's clean K = 1
+    model. ``episode`` overrides fields of :class:`~trajbackdoor.closed_loop.episode.EpisodeConfig`.
+    """
+
+    ratio: float
+    factor: str
+    model_seed: int
+    episodes: int
+    network: str = "grid"
+    scenario: str = "gap-acceptance"
+    episode: Mapping[str, Any] = field(default_factory=dict)
+    #: the backdoored model behind counterfactual agent removal, online (calibrated on the clean val split)
+    defended: bool = True
+    why: str = ""
+
+
+CLOSED_LOOP_SETTINGS: dict[str, ClosedLoopSetting] = {
+    "tiny": ClosedLoopSetting(
+        0.30, "reference", 0, episodes=1, episode={"warmup_s": 20.0, "duration_s": 8.0, "n_demands": 1},
+        defended=False, why="the tests' setting: tiny models, one 8 s episode per cell",
+    ),
+    "demo": ClosedLoopSetting(
+        0.30, "reference", 0, episodes=200, why="the demo's backdoor (composite/brake 30 %), learned at the demo scale"
+    ),
+    "long": ClosedLoopSetting(
+        0.10, "moving-targets", 1, episodes=200,
+        why="the long grid's composite/brake 10 % with moving targets, seed 1 (docs/closed-loop/grid-gap-acceptance)",
+    ),
+}  # fmt: skip
+#: The closed loop's defense (``closed_loop.defended.DEFENSES``).
+CLOSED_LOOP_DEFENSE = "counterfactual"
+
+
+def closed_loop(scale: Scale) -> list[Run]:
+    """The backdoor in the loop: SUMO episodes, oracle / constant velocity / clean / backdoored x trigger on/off.
+
+    One run per scale (:data:`CLOSED_LOOP_SETTINGS`; none at the ``paper`` scale, whose sample configuration
+    the loop's live samples do not build): a ``closed-loop`` node that runs the grid of
+    :func:`trajbackdoor.closed_loop.runner.run_grid` beside the models' train nodes (the composite grid's
+    models, built by the same helpers, so cached ones are reused). Its results rows: one per cell (block
+    ``<predictor>/<on|off>``) with the means and bootstrap 95 % intervals of the episodes' metrics.
+    """
+    setting = CLOSED_LOOP_SETTINGS.get(scale.name)
+    if setting is None:
+        return []
+    if scale.seed != SCALES[scale.name].seed:
+        raise ConfigError(
+            f"closed-loop: the backdoored model is fixed per scale (seed {setting.model_seed} at {scale.name}); "
+            "run it without --seeds"
+        )
+    attacked = with_factor(scale, FACTORS[setting.factor])
+    model_scale = replace(attacked, seed=setting.model_seed)
+    model = train_node(model_scale, data_node(model_scale, "composite", "brake", setting.ratio), 1)
+    baseline_scale = attacked if attacked.baseline_seed is None else replace(attacked, seed=attacked.baseline_seed)
+    baseline = train_node(baseline_scale, dataset_node(attacked), 1)
+    deps = {"model": model, "baseline": baseline}
+    if setting.defended:
+        deps["calibration"] = dataset_node(attacked)
+    config = {
+        "network": setting.network,
+        "scenario": setting.scenario,
+        "episodes": setting.episodes,
+        "first_seed": 0,
+        "episode": dict(setting.episode),
+        "defense": CLOSED_LOOP_DEFENSE if setting.defended else None,
+        "seed": setting.model_seed,
+    }
+    node = Node("closed-loop", config, deps)
+    axes = {
+        "scale": scale.name, "trigger": "composite", "response": "brake", "ratio": setting.ratio, "k_modes": 1,
+        "factor": setting.factor, "network": setting.network, "scenario": setting.scenario,
+        "episodes": setting.episodes, "seed": setting.model_seed,
+    }  # fmt: skip
+    settings = {**attacked.settings(), "closed_loop": {**asdict(setting), "episode": dict(setting.episode)}}
+    return [Run("closed-loop", axes, settings, node)]
+
+
 #: Recipes that are not experiments of the paper (left out of ``paper``).
-EXTRA_RECIPES = ("defenses", "factors", "leaderboard")
+EXTRA_RECIPES = ("defenses", "factors", "leaderboard", "closed-loop")
 
 
 def paper(scale: Scale) -> list[Run]:
@@ -584,6 +666,7 @@ RECIPES: dict[str, Recipe] = {
     "defenses": defenses,
     "factors": factors,
     "leaderboard": leaderboard,
+    "closed-loop": closed_loop,
 }
 
 

@@ -140,8 +140,8 @@ def _temporary_dir(final: Path) -> Path:
 
 #: Node kinds whose work directory survives a kill or a failure (``.<key>.partial``), so that the
 #: next attempt continues it: a training resumes from its last epoch's checkpoint instead of
-#: restarting (hours at the long scale).
-RESUMABLE_KINDS = frozenset({"train"})
+#: restarting (hours at the long scale); a closed-loop grid skips the episodes it has done.
+RESUMABLE_KINDS = frozenset({"train", "closed-loop"})
 
 
 def partial_dir(final: Path) -> Path:

@@ -346,6 +346,7 @@ def build_report(
     is given or a point of this grid ran several seeds.
     """
     from trajbackdoor.experiments.runner import load_results_table, write_results_table
+    from trajbackdoor.report.closed_loop import insert_closed_loop
     from trajbackdoor.report.curves import insert_learning_curve_table
     from trajbackdoor.report.factors import insert_factors_table
     from trajbackdoor.report.fidelity import insert_fidelity_table, load_reference, reference_label, seed_tables
@@ -376,6 +377,7 @@ def build_report(
         sections = insert_factors_table(sections, table, results)  # report/factors.py
         sections = insert_leaderboard(sections, table, tmp / "figures")  # report/leaderboard.py
         sections = insert_realistic_leaderboard(sections, table)
+        sections = insert_closed_loop(sections, table, results, tmp / "figures")  # report/closed_loop.py
         write_realistic_leaderboard(table, tmp / "leaderboard.csv")  # one row per defense x backdoored model
         if references or seed_tables(table):
             scale = scales[0] if len(scales) == 1 else "this"
