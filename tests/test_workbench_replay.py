@@ -82,7 +82,7 @@ def page(grid: Path) -> Path:
 
 
 def _go(browser: Browser, name: str) -> dict:
-    names = browser.evaluate("Array.from(document.querySelectorAll('#rows td.name')).map(e => e.textContent)")
+    names = browser.evaluate("Array.from(document.querySelectorAll('#rows tr')).map(r => r.dataset.name)")
     return browser.evaluate(f"TBW.go({names.index(name)}).then(TBW.state)")
 
 
@@ -128,16 +128,17 @@ def test_grid_lists_every_episode_filters_by_cell_and_a_failed_one_shows_its_mes
 ) -> None:
     browser.open(page / "index.html")
     rows = browser.evaluate(
-        "Array.from(document.querySelectorAll('#rows tr')).map(r => Array.from(r.cells).map(c => c.textContent))"
+        "Array.from(document.querySelectorAll('#rows tr'))"
+        ".map(r => [r.dataset.name].concat(Array.from(r.cells).map(c => c.textContent)))"
     )
     assert [r[0] for r in rows] == sorted(p.name for p in (grid / "episodes").iterdir())
     metrics = json.loads((grid / "episodes" / DONE / "result.json").read_text())["metrics"]
     done = next(r for r in rows if r[0] == DONE)
-    assert done[1:3] == ["done", str(metrics["attack_success"])]
-    assert float(done[3]) == pytest.approx(metrics["max_decel_mps2"], abs=0.005)
+    assert done[1:5] == ["constant-velocity-on", "2", "done", str(metrics["attack_success"])]
+    assert float(done[5]) == pytest.approx(metrics["max_decel_mps2"], abs=0.005)
     ttc = min(metrics["min_ttc_leader_s"], metrics["min_ttc_follower_s"])
-    assert float(done[4]) == pytest.approx(ttc, abs=0.05)
-    assert next(r for r in rows if r[0] == FAILED)[1] == "failed"
+    assert float(done[6]) == pytest.approx(ttc, abs=0.05)
+    assert next(r for r in rows if r[0] == FAILED)[1:4] == ["constant-velocity-off", "5", "failed"]
     state = browser.evaluate("TBW.setFilter({cell: 'constant-velocity-off'}).then(TBW.state)")
     assert state["n"] == 1 and state["name"] == FAILED
     text = browser.evaluate("document.getElementById('message').textContent")

@@ -699,7 +699,7 @@ REPLAY_HTML = """<!DOCTYPE html>
 <title>trajbackdoor closed-loop replay</title>
 <link rel="stylesheet" href="workbench.css">
 </head>
-<body>
+<body class="replay">
 <header>
   <h1 id="title">trajbackdoor closed-loop replay</h1>
   <dl id="facts"></dl>
@@ -713,7 +713,7 @@ REPLAY_HTML = """<!DOCTYPE html>
     </fieldset>
     <div id="count"></div>
     <div id="list" tabindex="-1">
-      <table id="episodes"><thead><tr><th>episode</th><th>status</th><th title="attack success">AS</th>
+      <table id="episodes"><thead><tr><th>cell</th><th>seed</th><th>status</th><th title="attack success">AS</th>
         <th title="largest deceleration of the ego, m/s&sup2;">max decel</th>
         <th title="smallest time to collision, leader or follower, s">min TTC</th></tr></thead>
         <tbody id="rows"></tbody></table>
@@ -751,7 +751,9 @@ REPLAY_CSS = """
 #list table { width: 100%; border-collapse: collapse; font-size: 12px; }
 #list th { position: sticky; top: 0; background: #eceff1; text-align: left; font-weight: 600; padding: 2px 4px; }
 #list td { padding: 2px 4px; border-bottom: 1px solid #f3f3f3; white-space: nowrap; }
-#list td.name { max-width: 130px; overflow: hidden; text-overflow: ellipsis; font-family: ui-monospace, monospace; }
+body.replay #side { width: 400px; }
+#list td.cell { max-width: 150px; overflow: hidden; text-overflow: ellipsis; }
+#list td.seed, #list td.as, #list td.decel, #list td.ttc { text-align: right; font-variant-numeric: tabular-nums; }
 #list tr.ep { cursor: pointer; }
 #list tr.ep:hover { background: #eef5fb; }
 #list tr.ep.current { background: #d4e8fa; }
@@ -873,9 +875,10 @@ REPLAY_JS = r"""
       var e = ix.episodes[p];
       var row = el('tr', 'ep' + (e.status !== 'done' ? ' failed' : ''));
       row.dataset.i = String(i);
-      var name = el('td', 'name', e.name);
-      name.title = e.cell + (e.seed === null ? '' : ', seed ' + e.seed);
-      row.appendChild(name);
+      row.dataset.name = e.name;
+      row.title = e.name;
+      row.appendChild(el('td', 'cell', e.cell));
+      row.appendChild(el('td', 'seed', e.seed === null ? '' : e.seed));
       row.appendChild(el('td', 'status', e.status));
       row.appendChild(el('td', 'as', e.attack_success === null ? '' : num(e.attack_success, 0)));
       row.appendChild(el('td', 'decel', num(e.max_decel_mps2, 2)));
@@ -1121,6 +1124,8 @@ REPLAY_JS = r"""
       svgEl('text', { x: 2, y: b.bottom }, strip).textContent = num(b.lo, 1);
       svgEl('text', { x: left + 4, y: b.top + 8 }, strip).textContent = b.label;
     });
+    svgEl('text', { x: left, y: H - 1 }, strip).textContent = num(t0, 1) + ' s';
+    svgEl('text', { x: W - right, y: H - 1, 'text-anchor': 'end' }, strip).textContent = num(t1, 1) + ' s';
     if (ep.present !== null && ep.present !== undefined) {
       var px = S.stripX(ep.present);
       svgEl('line', { 'class': 'present', x1: px, x2: px, y1: 0, y2: H }, strip);
