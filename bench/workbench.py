@@ -15,6 +15,13 @@ build the payload and write the page, the page's size, then in headless Chromium
   the scene painted), for 200 successive scenes (mostly from loaded chunks, a chunk crossed every
   100) and 100 random jumps (mostly a chunk not yet loaded): median, 95th percentile and max.
 
+``--replay GRID`` measures the closed-loop replay instead: ``--episodes`` episodes of a grid folder
+(``trajbackdoor closed-loop --out GRID``; all cells of the first seeds, linked into a new grid) are read
+and written as the replay page; then the page's load, a frame step (``TBW.seek`` one 0.1 s step on, to
+the SVG and to the second frame after, 200 steps) and an episode switch (100 successive, 50 random);
+with ``--screenshots DIR`` it also writes ``workbench-replay.png`` (the first episode with attack
+success, at the planner's first lane-change decision).
+
 Goal: load < 2 s, switch < 100 ms. ``--screenshots DIR`` also trains a small AutoBot-Ego on the tiny
 SUMO data poisoned at 30 % (composite trigger, curve TAR), evaluates it with ``evaluate --protocol
 backdoor --save-predictions --baseline-run`` (the baseline: a constant-velocity run on the clean data)
@@ -39,7 +46,8 @@ from trajbackdoor.attack.poison import poison_dataset
 from trajbackdoor.data.dataset import Dataset, load_dataset
 from trajbackdoor.defenses.runner import defend_to_directory
 from trajbackdoor.workbench.browser import Browser
-from trajbackdoor.workbench.page import DEFAULT_CHUNK_SIZE, page_order, write_page
+from trajbackdoor.workbench.episodes import load_replay
+from trajbackdoor.workbench.page import DEFAULT_CHUNK_SIZE, REPLAY_CHUNK_SIZE, page_order, write_page, write_replay_page
 from trajbackdoor.workbench.payload import WorkbenchPayload
 from trajbackdoor.workbench.sources import defense_payload, load_source
 
@@ -128,6 +136,94 @@ def run_bench(data: Path, samples: int, turns: int, work: Path, chunk_sizes: lis
         bench_page(page, turns)
 
 
+# ------------------------------------------------------------------------------ closed-loop replay
+
+
+def replay_subset(grid: Path, episodes: int, out: Path) -> Path:
+    """A grid folder linking ``episodes`` episodes of ``grid``: every cell of the first seeds."""
+    import json
+
+    folders = sorted((p for p in (grid / "episodes").iterdir() if p.is_dir()), key=lambda p: (p.name[-5:], p.name))
+    out.mkdir(parents=True)
+    shutil.copy(grid / "manifest.json", out / "manifest.json")
+    (out / "episodes").mkdir()
+    for folder in folders[:episodes]:
+        (out / "episodes" / folder.name).symlink_to(folder.resolve(), target_is_directory=True)
+    json.loads((out / "manifest.json").read_text())  # a readable manifest, or fail here
+    return out
+
+
+def run_replay_bench(grid: Path, episodes: int, turns: int, work: Path, screenshot_dir: Path | None) -> None:
+    subset = replay_subset(grid, episodes, work / "replay-grid")
+    start = time.perf_counter()
+    payload = load_replay(subset)
+    read_s = time.perf_counter() - start
+    start = time.perf_counter()
+    page = write_replay_page(payload, work / "replay-page")
+    write_s = time.perf_counter() - start
+    chunks = len(list((page / "data").glob("chunk-*.js")))
+    print(
+        f"replay of {grid} ({len(payload)} episodes): read {read_s:.1f} s, page {write_s:.1f} s, "
+        f"{du_mb(page):.1f} MB, {chunks} chunks of {REPLAY_CHUNK_SIZE} episodes "
+        f"(index {(page / 'data' / 'index.js').stat().st_size / 1e3:.0f} kB, a chunk "
+        f"{(page / 'data' / 'chunk-00000.js').stat().st_size / 1e3:.0f} kB)"
+    )
+    print("headless Chromium (under load: 2 cores shared with other developers and a training grid):")
+    with Browser(width_px=1280, height_px=800) as browser:
+        for turn in range(turns):
+            start = time.perf_counter()
+            browser.open(page / "index.html")
+            seen_s = time.perf_counter() - start
+            ready_ms = browser.evaluate("TBW.timings.readyMs")
+            print(
+                f"  load, turn {turn + 1}: {ready_ms:7.1f} ms in the page ({1000 * seen_s:7.1f} ms seen by the driver)"
+            )
+        n_frames = browser.evaluate("TBW.state().nFrames")
+        frames, drawn = [], []
+        for i in range(200):
+            frames.append(browser.evaluate(SWITCH % f"Promise.resolve(TBW.seek({(i + 1) % n_frames}))"))
+            drawn.append(browser.evaluate("TBW.timings.lastFrameMs"))
+        print(f"  frame step, to the SVG in the page: {stats(drawn)}")
+        print(f"  frame step, to the 2nd frame after:  {stats(frames)}")
+        n = browser.evaluate("TBW.state().n")
+        rng = np.random.default_rng(0)
+        for label, calls in (
+            ("successive", ["TBW.next()"] * min(100, n - 1)),
+            ("random jump", [f"TBW.go({int(i)})" for i in rng.integers(0, n, 50)]),
+        ):
+            frames, drawn = [], []
+            for call in calls:
+                frames.append(browser.evaluate(SWITCH % call))
+                drawn.append(browser.evaluate("TBW.timings.lastSwitchMs"))
+            print(f"  episode switch, {label}, to the SVG in the page: {stats(drawn)}")
+            print(f"  episode switch, {label}, to the 2nd frame after:  {stats(frames)}")
+    if screenshot_dir is not None:
+        replay_screenshot(page, screenshot_dir / "workbench-replay.png")
+
+
+def replay_screenshot(page: Path, out: Path) -> None:
+    """The first episode with attack success, at the planner's first lane-change decision (or the trigger's present)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with Browser(width_px=1200, height_px=720) as browser:
+        browser.open(page / "index.html")
+        browser.evaluate(
+            "(function () { var rows = Array.from(document.querySelectorAll('#rows tr'));"
+            " var i = rows.findIndex(function (r) { return r.cells[3].textContent === '1'; });"
+            " return TBW.go(Math.max(i, 0)); })()"
+        )
+        browser.evaluate(
+            "(function () { var n = TBW.state().nFrames;"
+            " for (var k = 0; k < n; k++) { TBW.seek(k);"
+            "   if (/change lane/.test(document.getElementById('plan').textContent)) { return k; } }"
+            " for (k = 0; k < n; k++) { TBW.seek(k);"
+            "   if (/\\(\\+0\\.0 s/.test(document.getElementById('time').textContent)) { return k; } }"
+            " return TBW.seek(0).k; })()"
+        )
+        browser.evaluate("TBW.setHeadingRight(true)")
+        browser.screenshot(out)
+    print(f"wrote {out} ({out.stat().st_size / 1e3:.0f} KB)")
+
+
 # ------------------------------------------------------------------------------ screenshots
 
 
@@ -192,10 +288,15 @@ def main() -> None:
     parser.add_argument("--screenshots", type=Path, help="also write the README's screenshots into this folder")
     parser.add_argument("--no-bench", action="store_true", help="only the screenshots")
     parser.add_argument("--work", type=Path, help="working folder, kept (trained runs reused); default: temporary")
+    parser.add_argument("--replay", type=Path, help="measure the closed-loop replay of this grid folder instead")
+    parser.add_argument("--episodes", type=int, default=200, help="--replay: episodes of the grid on the page")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="trajbackdoor-bench-workbench-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
+        if args.replay is not None:
+            run_replay_bench(args.replay, args.episodes, args.turns, work, args.screenshots)
+            return
         if not args.no_bench:
             sizes = [int(c) for c in args.chunk_sizes.split(",")]
             run_bench(simulated_dataset("demo", args.dataset), args.samples, args.turns, work, sizes)

@@ -121,6 +121,16 @@ def test_replay_draws_the_agents_of_a_frame_and_the_slider_and_keys_move_through
     assert state["nFrames"] == int((steps["t_s"] >= times[0] - 1e-6).sum())
     browser.press("ArrowLeft")
     assert browser.wait_for("TBW.state().k === 4")
+    # h: the view turns with the ego (its heading to the right), the ego stays where it is
+    world = "document.querySelector('#scene .world').getAttribute('transform')"
+    assert browser.evaluate(world) == ""
+    browser.press("h")
+    browser.wait_for(f"{world} !== ''")
+    turned = browser.evaluate(world)
+    yaw = float(second.loc[second["id"] == "cl_ego", "yaw"].iloc[0])  # t = first + 0.4 s: between frames 0 and 1
+    assert turned.startswith("rotate(")
+    assert abs((float(turned[len("rotate(") :].split()[0]) - np.degrees(yaw) + 180) % 360 - 180) < 10
+    browser.press("h")
 
 
 def test_grid_lists_every_episode_filters_by_cell_and_a_failed_one_shows_its_message(

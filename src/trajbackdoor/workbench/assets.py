@@ -689,7 +689,8 @@ JS = r"""
 # The replay of closed-loop episodes (an episode folder or a grid): the same shell, stylesheet and
 # conventions (data files calling ``TBW.index`` / ``TBW.chunk``, data reaching the DOM as text or as
 # attributes only), its own script. Keys: ``→``/``.`` next frame, ``←``/``,`` previous (shift: 1 s),
-# Home/End, space play/pause, ``j``/``↓`` next episode, ``k``/``↑`` previous, ``+``/``-`` zoom, ``0`` reset.
+# Home/End, space play/pause, ``j``/``↓`` next episode, ``k``/``↑`` previous, ``+``/``-`` zoom, ``0`` reset,
+# ``h`` the view north up or turned with the ego (driving to the right).
 
 REPLAY_HTML = """<!DOCTYPE html>
 <html lang="en">
@@ -728,6 +729,7 @@ REPLAY_HTML = """<!DOCTYPE html>
       <button id="play" type="button">play</button>
       <input id="slider" type="range" min="0" max="0" step="1" value="0" aria-label="time">
       <span id="time"></span>
+      <label><input id="heading" type="checkbox"> ego to the right (h)</label>
     </div>
     <div id="readout"><span id="speed"></span><span id="accel"></span><span id="plan"></span></div>
     <svg id="strip" role="img" aria-label="ego speed and acceleration over time"></svg>
@@ -737,7 +739,7 @@ REPLAY_HTML = """<!DOCTYPE html>
       <span class="key pred">target's predicted path (last plan)</span>
     </div>
     <div id="help">&rarr;/. next frame &middot; &larr;/, previous (shift: 1 s) &middot; Home/End &middot; space play
-      &middot; j/&darr; next episode &middot; k/&uarr; previous &middot; +/- zoom, 0 reset
+      &middot; j/&darr; next episode &middot; k/&uarr; previous &middot; +/- zoom, 0 reset &middot; h turn the view
       &middot; click the strip to seek</div>
   </main>
 </div>
@@ -793,7 +795,7 @@ REPLAY_JS = r"""
   window.TBW = TBW;
   var S = {
     index: null, chunks: {}, pending: {}, filtered: [], cur: 0, pos: undefined, ep: null, k: 0, times: [],
-    view: { r: 40 }, playing: null, token: 0, layers: null, rows: []
+    view: { r: 40 }, headingRight: false, playing: null, token: 0, layers: null, rows: []
   };
 
   // ------------------------------------------------------------------ data: registration and loading
@@ -972,7 +974,8 @@ REPLAY_JS = r"""
   function buildScene() {
     var svg = $('scene'), ep = S.ep;
     clear(svg);
-    var map = svgEl('g', { 'class': 'map' }, svg);
+    var world = svgEl('g', { 'class': 'world' }, svg);
+    var map = svgEl('g', { 'class': 'map' }, world);
     if (ep.d.length) {
       var d = ep.d.map(function (ring) { return 'M' + points(ring).replace(/ /g, 'L') + 'Z'; }).join('');
       svgEl('path', { 'class': 'drivable', d: d }, map);
@@ -980,8 +983,9 @@ REPLAY_JS = r"""
     var lanes = svgEl('g', { 'class': 'lanes' }, map);
     ep.l.forEach(function (lane) { svgEl('polyline', { 'class': 'lane', points: points(lane) }, lanes); });
     S.layers = {
-      prediction: svgEl('g', { 'class': 'predictions' }, svg),
-      vehicles: svgEl('g', { 'class': 'vehicles' }, svg),
+      world: world,
+      prediction: svgEl('g', { 'class': 'predictions' }, world),
+      vehicles: svgEl('g', { 'class': 'vehicles' }, world),
       scale: svgEl('g', { 'class': 'scale' }, svg)
     };
   }
@@ -1034,8 +1038,10 @@ REPLAY_JS = r"""
       svgEl('rect', { x: -p.l / 2, y: -p.wd / 2, width: p.l, height: p.wd, rx: 0.3 }, g);
       svgEl('rect', { 'class': 'nose', x: p.l / 2 - 0.8, y: -p.wd / 2 + 0.25, width: 0.5, height: p.wd - 0.5 }, g);
     });
-    S.ego = ego || at.poses[0] || { x: 0, y: 0 };
-    // the view: fixed world frame (north up), centred on the ego
+    S.ego = ego || at.poses[0] || { x: 0, y: 0, yaw: 0 };
+    // the view: centred on the ego, in the world frame (north up) or turned so that the ego drives to the right
+    L.world.setAttribute('transform', S.headingRight ? 'rotate(' + (S.ego.yaw * 180 / Math.PI).toFixed(2) + ' ' +
+      S.ego.x.toFixed(2) + ' ' + (-S.ego.y).toFixed(2) + ')' : '');
     var box = svg.getBoundingClientRect(), width = box.width || 600, height = box.height || 400;
     // S.view.r: metres from the ego to the nearer edge of the view
     var v = { w: S.view.r * width / Math.min(width, height) }, h = v.w * height / width, unit = 2 * v.w / width;
@@ -1173,6 +1179,14 @@ REPLAY_JS = r"""
     if (S.ep && S.times.length) { drawFrame(); }
   }
   TBW.zoom = zoom;
+  TBW.setHeadingRight = function (on) {
+    S.headingRight = !!on;
+    $('heading').checked = S.headingRight;
+    $('frame-title').textContent = S.headingRight ? 'bird\'s-eye view, following the ego (ego driving to the right)' :
+      'bird\'s-eye view, following the ego (north up)';
+    if (S.ep && S.times.length) { drawFrame(); }
+    return TBW.state();
+  };
   function onKey(e) {
     var target = e.target || {}, tag = target.tagName || '';
     if ((tag === 'INPUT' && target.type !== 'range') || tag === 'SELECT' || tag === 'TEXTAREA' ||
@@ -1188,6 +1202,7 @@ REPLAY_JS = r"""
     else if (key === '+' || key === '=') { zoom(1 / 1.25); }
     else if (key === '-') { zoom(1.25); }
     else if (key === '0') { S.view.r = 40; if (S.ep && S.times.length) { drawFrame(); } }
+    else if (key === 'h') { TBW.setHeadingRight(!S.headingRight); }
     else { done = false; }
     if (done) { e.preventDefault(); }
   }
@@ -1225,6 +1240,10 @@ REPLAY_JS = r"""
     });
     $('slider').addEventListener('input', function () { stop(); TBW.seek(Number($('slider').value)); });
     $('play').addEventListener('click', function () { $('play').blur(); TBW.play(!S.playing); });
+    $('heading').addEventListener('change', function () {
+      $('heading').blur();
+      TBW.setHeadingRight($('heading').checked);
+    });
     $('strip').addEventListener('click', function (e) {
       if (!S.stripT || !S.times.length) { return; }
       var box = $('strip').getBoundingClientRect();
