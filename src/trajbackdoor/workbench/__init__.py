@@ -5,6 +5,8 @@ The workbench lets a person do that looking and measures it:
 
 - :mod:`~trajbackdoor.workbench.sources` reads a defense's output folder or an evaluation folder into a
   typed :class:`~trajbackdoor.workbench.payload.WorkbenchPayload` (the scenes, in the target's frame);
+- :mod:`~trajbackdoor.workbench.episodes` reads a closed-loop episode folder or grid for a replay (vehicles,
+  the target's predicted path, the ego's speed, lanes of the network, over time);
 - :mod:`~trajbackdoor.workbench.page` writes the payload as a self-contained page (HTML, plain JS that
   draws SVG, data chunks loaded on demand) that opens from disk;
 - :mod:`~trajbackdoor.workbench.marks` scores the marks a person exported from the page against the
