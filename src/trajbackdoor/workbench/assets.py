@@ -931,7 +931,7 @@ REPLAY_JS = r"""
   function showEpisode(pos) {
     stop();
     var ix = S.index, entry = ix.episodes[pos], ep = episodeOf(pos);
-    S.pos = pos; S.ep = ep;
+    S.pos = pos; S.ep = ep; S.ego = null; S.drawnFrame = undefined;
     $('rank').textContent = (S.cur + 1) + ' / ' + S.filtered.length;
     $('scene-id').textContent = entry.name;
     var info = [entry.cell, entry.seed === null ? null : 'seed ' + entry.seed, entry.status,
@@ -1018,7 +1018,10 @@ REPLAY_JS = r"""
   }
   TBW.seek = function (k) {
     var t0 = performance.now();
-    if (!S.ep || !S.times.length) { $('time').textContent = ''; return TBW.state(); }
+    if (!S.ep || !S.times.length) {
+      ['time', 'speed', 'accel', 'plan'].forEach(function (id) { $(id).textContent = ''; });
+      return TBW.state();
+    }
     S.k = Math.max(0, Math.min(S.times.length - 1, k));
     drawFrame();
     TBW.timings.lastFrameMs = performance.now() - t0;

@@ -219,7 +219,11 @@ def encode_episode(
     ``s`` the 0.1 s trace ``{t, speed, accel, cmd}``; ``p`` the plans ``{t, accel, lc, em, path}``
     (path: ``[[probability or null, flat dm], ...]`` for the target); ``l`` lanes, ``d`` drivable rings.
     """
-    for name, table, column in (("agents.csv", agents, "x"), ("agents.csv", agents, "y"), ("steps.csv", steps, "t_s")):
+    checked = [("agents.csv", agents, c) for c in ("t_s", "x", "y")] + [
+        ("steps.csv", steps, "t_s"),
+        ("plans.csv", plans, "t_s"),
+    ]
+    for name, table, column in checked:
         values = pd.to_numeric(table[column], errors="coerce")
         if len(values) and not np.isfinite(values.to_numpy(dtype=np.float64)).all():
             bad = table[column][~np.isfinite(values.to_numpy(dtype=np.float64))].iloc[0]
