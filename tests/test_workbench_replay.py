@@ -187,8 +187,13 @@ def test_bad_episode_folders_exit_2_name_the_file_and_write_nothing(
     shutil.copytree(grid / "episodes" / DONE, bad_csv)
     agents = pd.read_csv(bad_csv / "agents.csv").drop(columns=["yaw"])
     agents.to_csv(bad_csv / "agents.csv", index=False)
+    bad_value = tmp_path / "bad-value"
+    shutil.copytree(grid / "episodes" / DONE, bad_value)
+    text = (bad_value / "plans.csv").read_text().splitlines()
+    (bad_value / "plans.csv").write_text("\n".join([text[0], "soon" + text[1][text[1].index(",") :], *text[2:]]) + "\n")
     cases = [
         ([no_steps], f"{no_steps}: closed-loop episode folder without steps.csv"),
+        ([bad_value], "plans.csv: column 't_s' has a non-finite value 'soon'"),
         ([bad_grid], f"{bad_grid / 'episodes' / FAILED}: closed-loop episode folder without agents.csv"),
         ([bad_csv], "agents.csv: missing column 'yaw'"),
         ([grid, "--network", "atlantis"], "unknown network 'atlantis'"),
