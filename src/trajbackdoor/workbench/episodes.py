@@ -268,9 +268,8 @@ def encode_episode(
         n_pred += 1
     paths: list[list[list[Any]]] = [[] for _ in range(len(plans))]
     if n_pred:
-        pred = np.stack(
-            [plans[[f"pred_x{k}", f"pred_y{k}"]].to_numpy(dtype=np.float64) for k in range(1, n_pred + 1)], axis=1
-        )  # [P, K, 2]
+        columns = [f"pred_{axis}{k}" for k in range(1, n_pred + 1) for axis in "xy"]
+        pred = plans[columns].to_numpy(dtype=np.float64).reshape(len(plans), n_pred, 2)  # [P, K, 2]
         has = np.isfinite(pred).all(axis=(1, 2))
         pred_dm = to_decimetres(pred - origin).reshape(len(plans), -1).tolist()
         for i in np.flatnonzero(has).tolist():
