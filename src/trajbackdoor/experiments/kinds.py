@@ -12,12 +12,15 @@ from __future__ import annotations
 import shutil
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.experiments.registry import NodeContext, register_kind
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def _load(path: Path) -> Any:
@@ -279,7 +282,10 @@ def closed_loop_kind(ctx: NodeContext) -> dict[str, Any]:
     frame.to_csv(ctx.workdir / "results.csv", index=False, float_format=CSV_FLOAT_FORMAT)
     table = closed_loop_table(frame)
     (ctx.workdir / "table.md").write_text(format_table(summary_table(frame)) + "\n")
-    blocks = {f"{row.pop('predictor')}/{row.pop('trigger')}": _scalars(row) for row in table.to_dict("records")}
+    blocks: dict[str, dict[str, float]] = {}
+    for record in table.to_dict("records"):
+        values = {str(name): value for name, value in record.items()}
+        blocks[f"{values.pop('predictor')}/{values.pop('trigger')}"] = _scalars(values)
     return {
         "grids": grids,
         "results": "results.csv",
@@ -291,7 +297,7 @@ def closed_loop_kind(ctx: NodeContext) -> dict[str, Any]:
     }
 
 
-def closed_loop_table(frame: Any) -> Any:
+def closed_loop_table(frame: pd.DataFrame) -> pd.DataFrame:
     """Per cell: ``closed_loop.metrics.summary_table`` (the time lost against the oracle of the same seed) with the
     episodes that failed and the share of episodes with a hard brake (mean and bootstrap interval)."""
     import pandas as pd

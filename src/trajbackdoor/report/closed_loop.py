@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from trajbackdoor.report.document import Section
-from trajbackdoor.report.figures import _save, done_rows
+from trajbackdoor.report.figures import done_rows, save_figure
 
 RECIPE = "closed-loop"
 #: the table's metrics: (block metric, column title), in the order of the issue's list
@@ -168,7 +168,7 @@ def figure_speed(grid: Path, out: Path, name: str, title: str) -> list[Path]:
     ax_accel.set_ylabel("ego acceleration (m/s², per 0.1 s step)")
     fig.suptitle(title)
     fig.tight_layout()
-    return _save(fig, out, name)
+    return save_figure(fig, out, name)
 
 
 def storyboard_episode(grid: Path) -> tuple[Path, Path | None] | None:

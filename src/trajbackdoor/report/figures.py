@@ -112,6 +112,11 @@ def _save(fig: Figure, out: Path, name: str) -> list[Path]:
     return paths
 
 
+def save_figure(fig: Figure, out: Path, name: str) -> list[Path]:
+    """``out/<name>.png`` and ``.pdf`` without the time of writing (same figure, same bytes); closes ``fig``."""
+    return _save(fig, out, name)
+
+
 #: Figure file metadata without the time of writing (matplotlib stamps a PDF's CreationDate otherwise),
 #: so that the same results give the same bytes.
 REPRODUCIBLE_METADATA: dict[str, dict[str, None]] = {"png": {}, "pdf": {"CreationDate": None}}
