@@ -75,8 +75,10 @@ def closed_loop_frame(table: pd.DataFrame) -> pd.DataFrame:
             record: dict[str, Any] = {}
             if several:
                 record["run"] = str(run_key)[:8]
-            record.update({"predictor": predictor, "trigger": trigger, "episodes": int(row.get("episodes", 0))})
-            record["failed"] = int(row["failed"]) if np.isfinite(row.get("failed", np.nan)) else 0
+            record.update({"predictor": predictor, "trigger": trigger})
+            for name in ("episodes", "failed"):  # a cell whose every episode failed has no episodes figure
+                value = float(row.get(name, np.nan))
+                record[name] = int(value) if np.isfinite(value) else 0
             record.update({title: _interval(row, name) for name, title in COLUMNS})
             out.append(record)
     return pd.DataFrame(out)
