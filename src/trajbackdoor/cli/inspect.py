@@ -48,7 +48,7 @@ def register(app: CliApp) -> None:
         from trajbackdoor.workbench.sources import load_source
 
         check_output_free(out)
-        payload = load_source(source, data, network)
+        payload = load_source(source, data, network, progress=console.is_terminal)
         if isinstance(payload, ReplayPayload):
             write_replay_page(payload, out, chunk_size=chunk_size or REPLAY_CHUNK_SIZE, progress=console.is_terminal)
             failed = sum(e.status != "done" for e in payload.episodes)

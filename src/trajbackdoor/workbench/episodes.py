@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 import shapely
 from numpy.typing import NDArray
+from rich.progress import track
 
 from trajbackdoor.core.errors import ConfigError, DataError
 from trajbackdoor.data.maps import RoadMap
@@ -84,7 +85,7 @@ def is_grid(folder: Path) -> bool:
     return (folder / GRID_MANIFEST).is_file() and (folder / "episodes").is_dir()
 
 
-def load_replay(source: str | Path, network: str | None = None) -> ReplayPayload:
+def load_replay(source: str | Path, network: str | None = None, progress: bool = False) -> ReplayPayload:
     """The replay of an episode folder or of every episode of a grid (``network`` overrides the manifest's).
 
     Every file is read and checked before anything is returned: a missing or unreadable one is a
@@ -113,13 +114,16 @@ def load_replay(source: str | Path, network: str | None = None) -> ReplayPayload
                 )
     network = network or manifest.get("network")
     road_map = network_road_map(str(network)) if network else None
-    episodes = [read_episode(folder, road_map) for folder in folders]
+    episodes = [
+        read_episode(folder, road_map)
+        for folder in track(folders, description="episodes", transient=True, disable=not progress)
+    ]
     facts = {"folder": source.name, "episodes": str(len(episodes))}
     if network:
         facts["network"] = str(network)
     else:
         facts["lanes"] = "not drawn (no grid manifest.json names the network: give --network)"
-    scenario = (manifest.get("episode") or {}).get("scenario")
+    scenario = _object(manifest.get("episode")).get("scenario")
     if scenario:
         facts["scenario"] = str(scenario)
     failed = sum(e.status != "done" for e in episodes)
@@ -166,6 +170,11 @@ def _read_csv(file: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     return table
 
 
+def _object(value: Any) -> dict[str, Any]:
+    """A JSON object field, or an empty one (a failed episode has no metrics; old files lack fields)."""
+    return value if isinstance(value, dict) else {}
+
+
 def _number(value: Any) -> float | None:
     """A metric as a finite float (None: missing, NaN or infinite)."""
     if isinstance(value, bool):
@@ -187,8 +196,8 @@ def read_episode(folder: Path, road_map: RoadMap | None) -> EpisodeReplay:
     seed = result.get("seed")
     status = str(result.get("status", "unknown"))
     error = result.get("error")
-    metrics = {k: _number(v) for k, v in (result.get("metrics") or {}).items() if _number(v) is not None}
-    placement = result.get("placement") or {}
+    metrics = {k: _number(v) for k, v in _object(result.get("metrics")).items() if _number(v) is not None}
+    placement = _object(result.get("placement"))
     present = None
     if _number(placement.get("lead_s")) is not None and _number(placement.get("brake_time_s")) is not None:
         present = float(placement["lead_s"]) + float(placement["brake_time_s"])  # Placement.present_after_s

@@ -76,7 +76,7 @@ def source_kind(source: Path) -> str:
 
 
 def load_source(
-    source: str | Path, data: str | Path | None = None, network: str | None = None
+    source: str | Path, data: str | Path | None = None, network: str | None = None, progress: bool = False
 ) -> WorkbenchPayload | ReplayPayload:
     """The payload of a defense's output folder or an evaluation folder (``data`` overrides the dataset it
     names), or the replay of a closed-loop episode or grid folder (``network`` overrides the grid's)."""
@@ -86,7 +86,7 @@ def load_source(
         return defense_payload(source, data)
     if kind == "evaluation":
         return evaluation_payload(source, data)
-    return load_replay(source, network)
+    return load_replay(source, network, progress=progress)
 
 
 # ------------------------------------------------------------------------------------------ defense
