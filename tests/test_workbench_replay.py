@@ -131,6 +131,11 @@ def test_replay_draws_the_agents_of_a_frame_and_the_slider_and_keys_move_through
     assert turned.startswith("rotate(")
     assert abs((float(turned[len("rotate(") :].split()[0]) - np.degrees(yaw) + 180) % 360 - 180) < 10
     browser.press("h")
+    # space: play (real time, one 0.1 s step per 0.1 s) and pause
+    browser.press(" ")
+    assert browser.wait_for("TBW.state().playing && TBW.state().k >= 6")
+    browser.press(" ")
+    assert browser.evaluate("TBW.state().playing") is False
 
 
 def test_grid_lists_every_episode_filters_by_cell_and_a_failed_one_shows_its_message(
