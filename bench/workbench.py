@@ -263,7 +263,9 @@ def screenshots(out_dir: Path, work: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     for name, source in (("defense", work / "clustering"), ("evaluation", evaluation)):
         shutil.rmtree(work / f"page-{name}", ignore_errors=True)
-        page = write_page(load_source(source), work / f"page-{name}")
+        payload = load_source(source)
+        assert isinstance(payload, WorkbenchPayload)  # a defense or an evaluation, not a closed-loop replay
+        page = write_page(payload, work / f"page-{name}")
         with Browser(width_px=1200, height_px=720) as browser:
             browser.open(page / "index.html")
             if name == "defense":  # the most suspicious poisoned sample, revealed
