@@ -201,12 +201,94 @@ def run_episode(
 
     Placement errors (no two-lane stretch on the network) are configuration errors and raise.
     ``placement`` replaces the scenario's draw (tests place vehicles by hand).
+
+    The episode runs in a child forked from this process (where ``os.fork`` exists): SUMO keeps state
+    across ``start``/``close`` within a process that ``loadState`` (the oracle's look-ahead) depends on,
+    so an oracle episode run after another SUMO simulation in the same process differed from the same
+    seed run alone. This process never starts SUMO; each child starts from its pristine state. A child
+    that dies (a crash inside SUMO) is a ``failed`` episode with the way it ended.
     """
+    sample_config = sample_config or SampleConfig()
+    placement = placement or place(config.scenario, env.routes, config.trigger(), seed)
+    if not hasattr(os, "fork"):
+        return _run_episode_here(env, predictor, seed, drive_trigger, config, sample_config, placement)
+    return _run_episode_forked(env, predictor, seed, drive_trigger, config, sample_config, placement)
+
+
+def _run_episode_forked(
+    env: Environment,
+    predictor: Predictor,
+    seed: int,
+    drive_trigger: bool,
+    config: EpisodeConfig,
+    sample_config: SampleConfig,
+    placement: Placement,
+) -> EpisodeResult:
+    """:func:`_run_episode_here` in a forked child; its result comes back pickled through a pipe.
+
+    The pickle is this process's own child's (trusted). SIGINT/SIGTERM take their default action in the
+    child (the CLI's handler signals every descendant and unwinds this process), and the child ends with
+    this process (PR_SET_PDEATHSIG) if this one is killed.
+    """
+    import pickle
+    import signal
+
+    from trajbackdoor.core import processes
+
+    start = time.perf_counter()
+    parent = os.getpid()
+    read_fd, write_fd = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns
+        code = 0
+        try:
+            os.close(read_fd)
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            processes.die_with_parent(parent)
+            result = _run_episode_here(env, predictor, seed, drive_trigger, config, sample_config, placement)
+            with os.fdopen(write_fd, "wb") as pipe:
+                pipe.write(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))
+        except BaseException:
+            code = 1
+        finally:
+            os._exit(code)
+    os.close(write_fd)
+    try:
+        with os.fdopen(read_fd, "rb") as pipe:
+            data = pipe.read()
+        _, status = os.waitpid(pid, 0)
+    except BaseException:  # interrupted: the child must not outlive the episode
+        try:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+        except (ProcessLookupError, ChildProcessError):
+            pass
+        raise
+    if os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0 and data:
+        result = pickle.loads(data)  # this process's own child's
+        assert isinstance(result, EpisodeResult)
+        return result
+    code = os.waitstatus_to_exitcode(status)
+    how = f"signal {-code}" if code < 0 else f"exit status {code}"
+    empty = pd.DataFrame()
+    return EpisodeResult(seed, "failed", f"the episode's process ended with {how}", {}, placement.to_json(), None,
+                         empty, empty, empty, time.perf_counter() - start, 0.0)  # fmt: skip
+
+
+def _run_episode_here(
+    env: Environment,
+    predictor: Predictor,
+    seed: int,
+    drive_trigger: bool,
+    config: EpisodeConfig,
+    sample_config: SampleConfig,
+    placement: Placement,
+) -> EpisodeResult:
+    """One episode in this process (its SUMO state: see :func:`run_episode`)."""
     from trajbackdoor.closed_loop.metrics import episode_metrics
 
-    sample_config = sample_config or SampleConfig()
     trigger = config.trigger()
-    placement = placement or place(config.scenario, env.routes, trigger, seed)
     start = time.perf_counter()
     loop = _Loop(env, predictor, seed, drive_trigger, config, sample_config, trigger, placement)
     try:
