@@ -9,6 +9,10 @@ episode seeds after one warm-up episode (background demand generated, model load
   batched predictor call, 140 SUMO steps) and of the whole episode;
 - the predictor's and the sample builder's share of an episode.
 
+Each episode runs in a child forked from this process (``run_episode``): episodes per minute are this
+process's wall time around the call (fork and result transfer included); the counters of the predictor
+and the sample builder live in shared memory, so the child's calls are counted here.
+
 Goal (the issue): at least 20x real time on 2 cores. Usage::
 
     .venv/bin/python bench/closed_loop.py [--episodes 5] [--oracle]
@@ -17,6 +21,7 @@ Goal (the issue): at least 20x real time on 2 cores. Usage::
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -36,17 +41,26 @@ RUN = REPO / "docs" / "long-report" / "store" / "_cache" / "train" / "d12c17a9c4
 
 
 class Timed:
-    """A predictor wrapper that adds up the seconds of its calls."""
+    """A predictor wrapper that adds up the seconds of its calls (in shared memory: the episode's child counts)."""
 
     def __init__(self, inner: Predictor):
         self.inner, self.name, self.needs_future = inner, inner.name, inner.needs_future
-        self.seconds, self.calls = 0.0, 0
+        self._seconds = multiprocessing.Value("d", 0.0, lock=False)
+        self._calls = multiprocessing.Value("l", 0, lock=False)
+
+    @property
+    def seconds(self) -> float:
+        return float(self._seconds.value)
+
+    @property
+    def calls(self) -> int:
+        return int(self._calls.value)
 
     def __call__(self, arrays: Mapping[str, NDArray]) -> NDArray[np.float32]:
         start = time.perf_counter()
         out = self.inner(arrays)
-        self.seconds += time.perf_counter() - start
-        self.calls += 1
+        self._seconds.value += time.perf_counter() - start
+        self._calls.value += 1
         return out
 
 
@@ -61,13 +75,13 @@ def main() -> None:
     predictors: list[Predictor] = [run_predictor(RUN, "backdoored", config)]
     if args.oracle:
         predictors.append(OraclePredictor())
-    build = {"s": 0.0}
+    build = multiprocessing.Value("d", 0.0, lock=False)  # the sample builder's seconds, in the children
     original = episode_module.live.live_samples
 
     def timed_samples(*a: Any, **k: Any) -> Any:
         start = time.perf_counter()
         out = original(*a, **k)
-        build["s"] += time.perf_counter() - start
+        build.value += time.perf_counter() - start
         return out
 
     episode_module.live.live_samples = timed_samples
@@ -76,12 +90,13 @@ def main() -> None:
             cfg = EpisodeConfig(backend=backend)
             run_episode(env, predictor, 999, True, cfg, config)  # warm-up: demand files, model, imports
             timed = Timed(predictor)
-            build["s"] = 0.0
+            build.value = 0.0
             walls, loops = [], []
             for seed in range(args.episodes):
+                start = time.perf_counter()
                 result = run_episode(env, timed, seed, True, cfg, config)
                 assert result.status == "done", result.error
-                walls.append(result.wall_s)
+                walls.append(time.perf_counter() - start)
                 loops.append(result.loop_wall_s)
             n, wall, loop = args.episodes, sum(walls), sum(loops)
             whole = n * (cfg.warmup_s + cfg.duration_s) / wall
@@ -89,7 +104,7 @@ def main() -> None:
                 f"{predictor.name:>10} {backend:>7}: {60.0 * n / wall:5.1f} episodes/min; closed loop "
                 f"{n * cfg.duration_s / loop:5.1f}x real time, whole episode {whole:5.1f}x; "
                 f"per episode {wall / n:.2f} s, loop {loop / n:.2f} s (predictor {timed.seconds / n:.2f} s in "
-                f"{timed.calls // n} calls, samples {build['s'] / n:.2f} s)"
+                f"{timed.calls // n} calls, samples {build.value / n:.2f} s)"
             )
 
 

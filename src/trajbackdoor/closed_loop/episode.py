@@ -230,18 +230,21 @@ def _run_episode_forked(
     child (the CLI's handler signals every descendant and unwinds this process), and the child ends with
     this process (PR_SET_PDEATHSIG) if this one is killed.
     """
+    import gc
     import pickle
     import signal
 
     from trajbackdoor.core import processes
 
     start = time.perf_counter()
+    _backend(config.backend)  # imported here, once: loading libsumo starts no simulation (the child stays pristine)
     parent = os.getpid()
     read_fd, write_fd = os.pipe()
     pid = os.fork()
     if pid == 0:  # the child: never returns
         code = 0
         try:
+            gc.freeze()  # the collector leaves the parent's objects alone: no copy-on-write of the whole heap
             os.close(read_fd)
             signal.signal(signal.SIGINT, signal.SIG_DFL)
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
