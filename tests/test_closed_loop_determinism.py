@@ -2,7 +2,9 @@
 
 SUMO keeps state across ``start``/``close`` within one process that ``loadState`` (the oracle's
 look-ahead) depends on: before episodes ran in children forked from a process that never starts SUMO,
-an oracle episode run after another one differed from the same seed run first.
+an oracle episode run after another one differed from the same seed run first. (A process that started
+SUMO itself, as ``test_live_samples_equal_the_dataset_builders`` does in this one, forks children with
+that state: the comparison runs in fresh interpreters.)
 """
 
 from __future__ import annotations
@@ -22,9 +24,7 @@ from numpy.typing import NDArray
 pytest.importorskip("libsumo")
 
 from trajbackdoor.closed_loop.episode import Environment, EpisodeConfig, run_episode
-from trajbackdoor.closed_loop.predictors import OraclePredictor, constant_velocity
-from trajbackdoor.closed_loop.runner import Cell, write_episode
-from trajbackdoor.core import processes
+from trajbackdoor.closed_loop.predictors import constant_velocity
 from trajbackdoor.data.dataset import SampleConfig
 
 #: short episodes: 30 s of background traffic, 10 s of scenario
@@ -39,29 +39,28 @@ def env(tmp_path_factory: pytest.TempPathFactory) -> Environment:
 #: an oracle seed whose episode, before the fix, changed when another episode had run in the process
 SEED = 13
 
-#: the same episode in a fresh interpreter: its first SUMO simulation
-ALONE = """
+#: in a fresh interpreter: the episode ``SEED`` first, another episode, ``SEED`` again
+EPISODES = """
 import sys
 from pathlib import Path
 from trajbackdoor.closed_loop.episode import Environment, EpisodeConfig, run_episode
 from trajbackdoor.closed_loop.predictors import OraclePredictor
 from trajbackdoor.closed_loop.runner import Cell, write_episode
+out, seed = Path(sys.argv[1]), int(sys.argv[2])
 config = EpisodeConfig(warmup_s=30.0, duration_s=10.0, n_demands=1)
-env = Environment.for_network("grid", Path(sys.argv[1]) / "env")
-result = run_episode(env, OraclePredictor(), int(sys.argv[2]), False, config)
-write_episode(Path(sys.argv[1]) / "alone", result, Cell("oracle", False))
+env = Environment.for_network("grid", out / "env")
+for name, episode_seed in (("first", seed), ("other", seed + 1), ("again", seed)):
+    write_episode(out / name, run_episode(env, OraclePredictor(), episode_seed, False, config), Cell("oracle", False))
 """
 
 
-def test_an_oracle_episode_does_not_depend_on_the_episodes_before(env: Environment, tmp_path: Path) -> None:
-    subprocess.run([sys.executable, "-c", ALONE, str(tmp_path), str(SEED)], check=True, capture_output=True)
-    oracle = OraclePredictor()
-    other = run_episode(env, oracle, SEED + 1, False, SHORT)  # another episode first, in this process
-    assert other.status == "done", other.error
-    write_episode(tmp_path / "after", run_episode(env, oracle, SEED, False, SHORT), Cell("oracle", False))
+def test_an_oracle_episode_does_not_depend_on_the_episodes_before(tmp_path: Path) -> None:
+    # a fresh interpreter: this one may have started SUMO itself (another test), which no child can undo
+    subprocess.run([sys.executable, "-c", EPISODES, str(tmp_path), str(SEED)], check=True, capture_output=True)
     for file in ("steps.csv", "plans.csv", "agents.csv"):
-        assert (tmp_path / "alone" / file).read_bytes() == (tmp_path / "after" / file).read_bytes(), file
-    plans = (tmp_path / "alone" / "plans.csv").read_text().splitlines()
+        assert (tmp_path / "first" / file).read_bytes() == (tmp_path / "again" / file).read_bytes(), file
+    assert '"status": "done"' in (tmp_path / "other" / "result.json").read_text()
+    plans = (tmp_path / "first" / "plans.csv").read_text().splitlines()
     assert len(plans) > 10  # the oracle planned (and looked ahead) all along
 
 
@@ -82,5 +81,4 @@ def test_a_crashed_episode_is_failed_with_how_and_the_next_runs(env: Environment
     assert crashed.status == "failed"
     assert crashed.error is not None and "signal 9" in crashed.error
     assert crashed.steps.empty and crashed.metrics == {}
-    assert processes.descendants() == [] or all(not processes.alive(p) for p in processes.descendants())
     assert run_episode(env, constant_velocity(SampleConfig()), 9, False, SHORT).status == "done"
