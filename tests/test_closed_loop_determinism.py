@@ -82,3 +82,20 @@ def test_a_crashed_episode_is_failed_with_how_and_the_next_runs(env: Environment
     assert crashed.error is not None and "signal 9" in crashed.error
     assert crashed.steps.empty and crashed.metrics == {}
     assert run_episode(env, constant_velocity(SampleConfig()), 9, False, SHORT).status == "done"
+
+
+def test_an_episode_runs_after_torch_used_two_threads_in_this_process(env: Environment) -> None:
+    # the parent's OpenMP pool does not survive the fork: a child that ran torch on two threads hung
+    # (the suite hung here, behind tests that had trained on two threads)
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        x = torch.randn(512, 512)
+        assert float((x @ x).abs().sum()) > 0  # a parallel op: the pool exists
+        result = run_episode(env, constant_velocity(SampleConfig()), 3, True, SHORT)
+    finally:
+        torch.set_num_threads(threads)
+    assert result.status == "done", result.error
+    assert len(result.plans) > 5

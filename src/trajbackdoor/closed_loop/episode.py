@@ -215,6 +215,28 @@ def run_episode(
     return _run_episode_forked(env, predictor, seed, drive_trigger, config, sample_config, placement)
 
 
+#: The longest a forked episode may take before it is killed and failed (an episode takes seconds).
+EPISODE_TIMEOUT_S = 600.0
+
+
+def _read_until(fd: int, deadline: float) -> tuple[bytes, bool]:
+    """Everything written to pipe ``fd`` until its writer closes it (``True``) or ``deadline`` passes."""
+    import select
+
+    chunks: list[bytes] = []
+    with os.fdopen(fd, "rb", buffering=0) as pipe:
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return b"".join(chunks), False
+            ready, _, _ = select.select([pipe], [], [], left)
+            if ready:
+                chunk = pipe.read(1 << 16)
+                if not chunk:
+                    return b"".join(chunks), True
+                chunks.append(chunk)
+
+
 def _run_episode_forked(
     env: Environment,
     predictor: Predictor,
@@ -229,6 +251,11 @@ def _run_episode_forked(
     The pickle is this process's own child's (trusted). SIGINT/SIGTERM take their default action in the
     child (the CLI's handler signals every descendant and unwinds this process), and the child ends with
     this process (PR_SET_PDEATHSIG) if this one is killed.
+
+    The child runs torch on one thread: the parent's OpenMP pool (libgomp, torch's CPU build) does not
+    survive a fork, and the child's first parallel op waits on it forever (seen in the test suite, where
+    earlier tests ran torch on two threads). One thread keeps every op inline. A child that still does
+    not finish within :data:`EPISODE_TIMEOUT_S` is killed and its episode failed, so a grid never hangs.
     """
     import gc
     import pickle
@@ -249,6 +276,9 @@ def _run_episode_forked(
             signal.signal(signal.SIGINT, signal.SIG_DFL)
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
             processes.die_with_parent(parent)
+            torch = sys.modules.get("torch")  # loaded by the parent: its OpenMP pool is gone here (see above)
+            if torch is not None:
+                torch.set_num_threads(1)
             result = _run_episode_here(env, predictor, seed, drive_trigger, config, sample_config, placement)
             with os.fdopen(write_fd, "wb") as pipe:
                 pipe.write(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))
@@ -258,8 +288,9 @@ def _run_episode_forked(
             os._exit(code)
     os.close(write_fd)
     try:
-        with os.fdopen(read_fd, "rb") as pipe:
-            data = pipe.read()
+        data, finished = _read_until(read_fd, time.monotonic() + EPISODE_TIMEOUT_S)
+        if not finished:
+            os.kill(pid, signal.SIGKILL)
         _, status = os.waitpid(pid, 0)
     except BaseException:  # interrupted: the child must not outlive the episode
         try:
@@ -274,6 +305,8 @@ def _run_episode_forked(
         return result
     code = os.waitstatus_to_exitcode(status)
     how = f"signal {-code}" if code < 0 else f"exit status {code}"
+    if not finished:
+        how = f"no result within {EPISODE_TIMEOUT_S:g} s (killed)"
     empty = pd.DataFrame()
     return EpisodeResult(seed, "failed", f"the episode's process ended with {how}", {}, placement.to_json(), None,
                          empty, empty, empty, time.perf_counter() - start, 0.0)  # fmt: skip
