@@ -157,7 +157,7 @@ def test_the_size_guard_refuses_large_files_unless_lifted(tmp_path: Path) -> Non
         require_weights(packed_big / "run", ("best",))
     with pytest.raises(ConfigError, match="unknown weights"):
         pack_results(results, tmp_path / "bad", weights=("final",))
-    # a finished retraining defense: its retrained run's Lightning checkpoint is resume state, left out
+    # a finished retraining defense: its retrained run (checkpoint, weights) is read by nothing later, left out
     defense = results / CACHE_DIR / "defense" / "0a0b0c0d0e0f0a0b"
     retrained = defense / "defense" / "retrained-run"
     (retrained / "checkpoints").mkdir(parents=True)
@@ -167,11 +167,9 @@ def test_the_size_guard_refuses_large_files_unless_lifted(tmp_path: Path) -> Non
     (defense / "defense" / "report.json").write_text("{}")
     packed = pack_results(results, tmp_path / "defense", drop_large_weights=True)
     packed_defense = tmp_path / "defense" / CACHE_DIR / "defense" / defense.name
-    assert packed.dropped_checkpoints == 1
-    assert (packed_defense / "defense" / "report.json").exists() and (
-        packed_defense / "defense" / "retrained-run" / "best.pt"
-    ).exists()
-    assert not (packed_defense / "defense" / "retrained-run" / "checkpoints" / "last.ckpt").exists()
+    assert packed.dropped_model_files == 2
+    assert (packed_defense / "defense" / "report.json").exists()
+    assert not (packed_defense / "defense" / "retrained-run").exists()
 
 
 def _dataset_key(training: Path) -> str:

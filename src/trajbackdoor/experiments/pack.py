@@ -18,9 +18,11 @@ A grid that runs across several sittings on machines that do not outlive them (t
   and so does a training that no finished protocol has evaluated yet (a run killed between its
   training and its evaluation). ``weights=("best", "last")`` keeps both everywhere, ``weights=()``
   none but those (a pack for the report only: the report reads no weights);
-- of every other finished node, all but its Lightning checkpoints (``*.ckpt``: resume state with the
-  optimizer, which no finished node's reader loads), e.g. the run a retraining defense trained
-  (``defense/retrained-run/checkpoints/last.ckpt``, 3.3 MB for the ``small`` model);
+- of every other finished node, all but the model files in it (``*.ckpt``, ``*.pt``): the runs a
+  retraining or repairing defense trained (``defense/retrained-run/``, ``defense/repaired-run/``: 1.2 MB
+  of weights, 3.3 MB of Lightning checkpoint for the ``small`` model) are read by no later node and no
+  report (they read the defense's ``report.json`` and ``samples.parquet``, which are kept); the original
+  results folder has them;
 - with ``partials``, the trainings in progress (``.<key>.partial``) whole, so that they resume from
   their last epoch instead of restarting. Off by default: their checkpoint holds the optimizer state.
 
@@ -63,8 +65,8 @@ DEFAULT_WEIGHTS = ("best",)
 DEFAULT_MAX_FILE_MB = 1.5
 #: beside a packed training's node.json: what the pack left out of it
 PACKED_FILE = "packed.json"
-#: Lightning's checkpoint files (weights, optimizer and schedule state: only a training in progress needs one)
-CHECKPOINT_SUFFIX = ".ckpt"
+#: model files: Lightning checkpoints (weights, optimizer and schedule state) and weights
+MODEL_SUFFIXES = frozenset({".ckpt", ".pt"})
 
 
 @dataclass
@@ -82,8 +84,8 @@ class PackSummary:
     largest_file: tuple[int, str] = (0, "")
     #: packed trainings given the record of their training data they lacked (``run/attack.json``)
     recorded_attacks: int = 0
-    #: Lightning checkpoints (resume state) left out of finished nodes other than trainings
-    dropped_checkpoints: int = 0
+    #: model files (``*.ckpt``, ``*.pt``) left out of finished nodes other than trainings
+    dropped_model_files: int = 0
 
 
 def _files(source: Path, skip: frozenset[str] = frozenset()) -> list[Path]:
@@ -144,9 +146,9 @@ def _plan(
             kept = weights if kind != "train" or node.name in done_with_last else WEIGHTS
             skip = _training_skips(kept) if kind == "train" else frozenset()
             files = _files(node, skip)
-            if kind != "train":  # a retraining defense's run: its resume state is not a result
-                kept_files = [f for f in files if f.suffix != CHECKPOINT_SUFFIX]
-                summary.dropped_checkpoints += len(files) - len(kept_files)
+            if kind != "train":  # a defense's retrained or repaired run: no later node or report reads it
+                kept_files = [f for f in files if f.suffix not in MODEL_SUFFIXES]
+                summary.dropped_model_files += len(files) - len(kept_files)
                 files = kept_files
             copies += [(node / f, relative / f) for f in files]
             summary.nodes[kind] = summary.nodes.get(kind, 0) + 1
