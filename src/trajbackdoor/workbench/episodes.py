@@ -93,7 +93,7 @@ def load_replay(source: str | Path, network: str | None = None, progress: bool =
     """
     source = Path(source)
     if is_grid(source):
-        manifest = _read_json(source / GRID_MANIFEST)
+        manifest = read_json_object(source / GRID_MANIFEST)
         folders = sorted(p for p in (source / "episodes").iterdir() if p.is_dir() and not p.name.startswith("."))
         if not folders:
             raise DataError(f"{source / 'episodes'}: a closed-loop grid without episodes; nothing to replay")
@@ -101,7 +101,7 @@ def load_replay(source: str | Path, network: str | None = None, progress: bool =
     elif is_episode(source):
         folders = [source]
         grid = source.parent.parent
-        manifest = _read_json(grid / GRID_MANIFEST) if is_grid(grid) else {}
+        manifest = read_json_object(grid / GRID_MANIFEST) if is_grid(grid) else {}
         title = f"closed-loop episode: {source.name}"
     else:
         raise ConfigError(f"{source}: neither a closed-loop episode folder ({', '.join(EPISODE_FILES)}) nor a grid")
@@ -144,7 +144,8 @@ def network_road_map(network: str) -> RoadMap:
 # ------------------------------------------------------------------------------------------ reading
 
 
-def _read_json(file: Path) -> dict[str, Any]:
+def read_json_object(file: Path) -> dict[str, Any]:
+    """The JSON object in ``file``; anything else is one DataError naming the file."""
     try:
         payload = json.loads(file.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -186,7 +187,7 @@ def _number(value: Any) -> float | None:
 
 def read_episode(folder: Path, road_map: RoadMap | None) -> EpisodeReplay:
     """One episode folder, checked and encoded for the page (see the module docstring)."""
-    result = _read_json(folder / "result.json")
+    result = read_json_object(folder / "result.json")
     steps = _read_csv(folder / "steps.csv", STEP_COLUMNS)
     plans = _read_csv(folder / "plans.csv", PLAN_COLUMNS)
     agents = _read_csv(folder / "agents.csv", AGENT_COLUMNS)

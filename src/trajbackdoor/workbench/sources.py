@@ -23,7 +23,6 @@ Anything else is refused with one line naming the folder and what is missing.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +35,7 @@ from trajbackdoor.core.errors import ConfigError, DataError
 from trajbackdoor.core.geometry import global_to_local
 from trajbackdoor.data.dataset import Dataset, load_dataset
 from trajbackdoor.workbench.episodes import ReplayPayload, is_episode, is_grid, load_replay
+from trajbackdoor.workbench.episodes import read_json_object as _read_json
 from trajbackdoor.workbench.payload import SCENE_FIELDS, Panel, PredictionSet, SceneArrays, WorkbenchPayload
 
 #: Half the side of the square around the target in which the drivable area is drawn, metres.
@@ -90,16 +90,6 @@ def load_source(
 
 
 # ------------------------------------------------------------------------------------------ defense
-
-
-def _read_json(file: Path) -> dict[str, Any]:
-    try:
-        payload = json.loads(file.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DataError(f"{file}: cannot read ({exc})") from exc
-    if not isinstance(payload, dict):
-        raise DataError(f"{file}: expected a JSON object")
-    return payload
 
 
 def _dataset_named(file: Path, payload: dict[str, Any], data: str | Path | None) -> Dataset:
