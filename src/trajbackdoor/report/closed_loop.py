@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from trajbackdoor.report.document import Section
+from trajbackdoor.report.document import Section, insert_before_appendix
 from trajbackdoor.report.figures import done_rows, save_figure
 
 RECIPE = "closed-loop"
@@ -258,13 +258,4 @@ def insert_closed_loop(
 ) -> list[Section]:
     """``sections`` with the closed-loop section before the failed runs / run configs (unchanged without runs)."""
     extra = closed_loop_sections(table, results, figure_dir)
-    out = list(sections)
-    where = next(
-        (
-            i
-            for i, s in enumerate(out)
-            if s.kind == "heading" and s.level == 2 and s.content in ("Failed runs", "Run configs")
-        ),
-        len(out),
-    )
-    return [*out[:where], *extra, *out[where:]]
+    return insert_before_appendix(sections, extra)

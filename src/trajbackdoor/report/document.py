@@ -151,3 +151,17 @@ def render_html(sections: Sequence[Section], title: str) -> str:
             parts.append(f"<pre>{html.escape(section.content)}</pre>")
     parts.append("</body></html>")
     return "\n".join(parts)
+
+
+def insert_before_appendix(sections: Sequence[Section], extra: Sequence[Section]) -> list[Section]:
+    """``sections`` with ``extra`` before the failed runs / run configs (at the end when neither is there)."""
+    out = list(sections)
+    where = next(
+        (
+            i
+            for i, s in enumerate(out)
+            if s.kind == "heading" and s.level == 2 and s.content in ("Failed runs", "Run configs")
+        ),
+        len(out),
+    )
+    return [*out[:where], *extra, *out[where:]]

@@ -184,17 +184,10 @@ def leaderboard_sections(frame: pd.DataFrame, figure_dir: Path) -> list[Section]
 
 def insert_leaderboard(sections: Sequence[Section], table: pd.DataFrame, figure_dir: Path) -> list[Section]:
     """``sections`` with the leaderboard before the failed runs / run configs (at the end when neither is there)."""
+    from trajbackdoor.report.document import insert_before_appendix
+
     extra = leaderboard_sections(leaderboard_frame(table), figure_dir)
-    out = list(sections)
-    where = next(
-        (
-            i
-            for i, s in enumerate(out)
-            if s.kind == "heading" and s.level == 2 and s.content in ("Failed runs", "Run configs")
-        ),
-        len(out),
-    )
-    return [*out[:where], *extra, *out[where:]]
+    return insert_before_appendix(sections, extra)
 
 
 def leaderboard_markdown(frame: pd.DataFrame, figure_dir: Path, figure_link: str = ".") -> str:
