@@ -1,4 +1,4 @@
-"""``trajbackdoor experiment run|list``: the paper's experiments as resumable grids."""
+"""``trajbackdoor experiment run|pack|status|list``: the paper's experiments as resumable grids."""
 
 from __future__ import annotations
 
@@ -145,6 +145,53 @@ def register(app: CliApp) -> None:
             f"{summary.skipped_rebuilt} datasets left to be rebuilt; {summary.recorded_attacks} trainings given the "
             "record of their training data)",
             highlight=False,
+        )
+
+    @group.command("status")
+    def status(
+        recipe: str = typer.Argument(..., help="Experiment name (see `trajbackdoor experiment list`)."),
+        scale: str = typer.Option("demo", "--scale", help="The scale the grid runs at."),
+        out: Path = typer.Option(Path("results"), "--out", help="Results directory of `experiment run`."),
+        jobs: int = typer.Option(1, "--jobs", min=1, help="Nodes at a time, for the wall time left."),
+        only: list[str] = typer.Option([], "--only", help="As for `experiment run`."),
+        poison_splits: str | None = typer.Option(None, "--poison-splits", help="As for `experiment run`."),
+        seeds: str | None = typer.Option(None, "--seeds", help="As for `experiment run`."),
+        model: str | None = typer.Option(None, "--model", help="As for `experiment run`."),
+        factor: str | None = typer.Option(None, "--factor", help="As for `experiment run`."),
+    ) -> None:
+        """What the grid `experiment run` would run has done and has left, and an estimate of the time left.
+
+        Reads OUT only (safe beside a running grid). Node times are the ones recorded, so an estimate
+        carries the load the done nodes ran under.
+        """
+        from trajbackdoor.experiments.recipes import expand_recipe, filter_runs, parse_models, parse_only, parse_seeds
+        from trajbackdoor.experiments.status import grid_status
+
+        runs = filter_runs(
+            expand_recipe(recipe, scale, poison_splits, parse_seeds(seeds), parse_models(model), factor),
+            parse_only(only),
+        )
+        state = grid_status(runs, out)
+        table = Table("node kind", "done", "in progress", "to do", "spent (h)", "per node (min)", "left (h)")
+        for kind in state.kinds:
+            table.add_row(
+                kind.kind,
+                str(kind.done),
+                str(kind.in_progress),
+                str(kind.to_do),
+                f"{kind.spent_s / 3600:.2f}",
+                "?" if kind.per_node_s is None else f"{kind.per_node_s / 60:.1f}",
+                "?" if kind.left_s is None else f"{kind.left_s / 3600:.2f}",
+            )
+        console = make_console()
+        console.print(table)
+        wall = state.wall_left_s(jobs)
+        left = "unknown (a kind has no done node to go by)" if wall is None else f"about {wall / 3600:.1f} h"
+        console.print(
+            f"{recipe} ({scale}) in {out}: {state.runs_done} of {len(runs)} runs done, {state.runs_failed} failed, "
+            f"{state.runs_to_do} to do; {state.spent_s / 3600:.2f} node hours spent; left at --jobs {jobs}: {left}",
+            highlight=False,
+            soft_wrap=True,
         )
 
     @group.command("list")
