@@ -152,22 +152,20 @@ svg .scale line { stroke: #000; stroke-width: 2; vector-effect: non-scaling-stro
 #help { font-size: 11px; color: #777; }
 """
 
-JS = r"""
-(function () {
-  'use strict';
+# The part of the two page scripts (the scene page's ``JS`` and the replay's ``REPLAY_JS``) that is the
+# same: the ``TBW`` object and its data registration, loading a data file by a ``<script>`` tag, the
+# small DOM helpers and the start. Each script is this plus its own body inside one closure, so the
+# page still loads from disk as one file; the body declares ``S`` (with ``index``, ``chunks``,
+# ``pending``) and ``setUp()``, which draws the header, wires the controls and returns the first
+# filtering's promise.
+_SHARED_JS = r"""
   var NS = 'http://www.w3.org/2000/svg';
-  var ROW_PX = 22;
   var TBW = { ready: false, timings: {} };
   window.TBW = TBW;
-  var S = {
-    index: null, chunks: {}, pending: {}, truth: {}, truthPending: {}, filtered: [], cur: 0,
-    reveal: false, marks: {}, viewed: [], viewedSet: {}, view: null, token: 0, svgs: [], dragging: null
-  };
 
   // ------------------------------------------------------------------ data: registration and loading
   TBW.index = function (data) { S.index = data; };
   TBW.chunk = function (c, data) { S.chunks[c] = data; if (S.pending[c]) { S.pending[c].resolve(); } };
-  TBW.truth = function (c, data) { S.truth[c] = data; if (S.truthPending[c]) { S.truthPending[c].resolve(); } };
 
   function pad(c) { return ('00000' + c).slice(-5); }
   function load(kind, c, store, pending) {
@@ -184,10 +182,6 @@ JS = r"""
   }
   function chunkOf(pos) { return Math.floor(pos / S.index.chunkSize); }
   function loadData(pos) { return load('chunk', chunkOf(pos), S.chunks, S.pending); }
-  function loadTruth(pos) {
-    if (!S.index.hasTruth) { return Promise.resolve(); }
-    return load('truth', chunkOf(pos), S.truth, S.truthPending);
-  }
 
   // ------------------------------------------------------------------ small DOM helpers
   function el(tag, cls, text) {
@@ -202,12 +196,64 @@ JS = r"""
     if (parent) { parent.appendChild(node); }
     return node;
   }
+  function clear(node) { while (node.firstChild) { node.removeChild(node.firstChild); } }
   function $(id) { return document.getElementById(id); }
   function points(flat) {
     var out = [];
     for (var i = 0; i + 1 < flat.length; i += 2) { out.push((flat[i] / 10) + ',' + (-flat[i + 1] / 10)); }
     return out.join(' ');
   }
+  function niceLength(m) {  // a round scale-bar length (1, 2 or 5 times a power of ten) near m
+    var p = Math.pow(10, Math.floor(Math.log10(m))), r = m / p;
+    return (r >= 5 ? 5 : r >= 2 ? 2 : 1) * p;
+  }
+  function showFacts(facts) {  // the index's [name, value] pairs as a definition list, as text
+    var box = $('facts');
+    facts.forEach(function (pair) {
+      var div = el('div');
+      div.appendChild(el('dt', null, pair[0]));
+      div.appendChild(el('dd', null, pair[1]));
+      box.appendChild(div);
+    });
+  }
+
+  // ------------------------------------------------------------------ start
+  TBW.start = function () {
+    if (!S.index) {
+      $('title').textContent = 'data/index.js did not load: open the page from its folder';
+      return Promise.resolve();
+    }
+    return setUp().then(function () {
+      TBW.ready = true;
+      TBW.timings.readyMs = performance.now();
+    }, function (err) {
+      $('title').textContent = String(err);
+      TBW.error = String(err);
+    });
+  };
+  document.addEventListener('DOMContentLoaded', function () { TBW.start(); });
+"""
+
+
+def _page_script(body: str) -> str:
+    """A page's whole script: the shared part, then its own body, in one closure."""
+    return "\n(function () {\n  'use strict';" + _SHARED_JS + body + "})();\n"
+
+
+JS = _page_script(r"""
+  var ROW_PX = 22;
+  var S = {
+    index: null, chunks: {}, pending: {}, truth: {}, truthPending: {}, filtered: [], cur: 0,
+    reveal: false, marks: {}, viewed: [], viewedSet: {}, view: null, token: 0, svgs: [], dragging: null
+  };
+
+  // ------------------------------------------------------------------ the truth: its own data files
+  TBW.truth = function (c, data) { S.truth[c] = data; if (S.truthPending[c]) { S.truthPending[c].resolve(); } };
+  function loadTruth(pos) {
+    if (!S.index.hasTruth) { return Promise.resolve(); }
+    return load('truth', chunkOf(pos), S.truth, S.truthPending);
+  }
+
   function fmt(x) { return (x === null || x === undefined || isNaN(x)) ? 'n/a' : Number(x).toPrecision(4); }
 
   // ------------------------------------------------------------------ marks (localStorage)
@@ -363,7 +409,7 @@ JS = r"""
     var list = $('list'), spacer = $('list-spacer'), ix = S.index;
     var first = Math.max(0, Math.floor(list.scrollTop / ROW_PX) - 5);
     var last = Math.min(S.filtered.length, first + Math.ceil((list.clientHeight || 600) / ROW_PX) + 10);
-    while (spacer.firstChild) { spacer.removeChild(spacer.firstChild); }
+    clear(spacer);
     for (var i = first; i < last; i++) {
       var p = S.filtered[i], id = ix.ids[p], mark = S.marks[id];
       var row = el('div', 'row' + (i === S.cur ? ' current' : ''));
@@ -419,13 +465,9 @@ JS = r"""
     var aspect = box && box.height > 0 ? box.width / box.height : 1.5;  // the half width that fits both extents
     S.view = { cx: (x0 + x1) / 2, cy: (y0 + y1) / 2, w: Math.max(30, 0.6 * Math.max(x1 - x0, (y1 - y0) * aspect)) };
   }
-  function niceLength(m) {
-    var p = Math.pow(10, Math.floor(Math.log10(m))), r = m / p;
-    return (r >= 5 ? 5 : r >= 2 ? 2 : 1) * p;
-  }
   function drawPanel(k, pos, truth) {
     var svg = S.svgs[k], entry = entryOf(pos, k), def = S.index.panels[k];
-    while (svg.firstChild) { svg.removeChild(svg.firstChild); }
+    clear(svg);
     var box = svg.getBoundingClientRect(), width = box.width || 600, height = box.height || 400;
     var v = S.view, h = v.w * height / width, unit = 2 * v.w / width;  // metres per pixel
     svg.setAttribute('viewBox', [v.cx - v.w, -v.cy - h, 2 * v.w, 2 * h].join(' '));
@@ -511,7 +553,7 @@ JS = r"""
     showCaption(pos);
   }
   function clearScene() {
-    S.svgs.forEach(function (svg) { while (svg.firstChild) { svg.removeChild(svg.firstChild); } });
+    S.svgs.forEach(clear);
     $('scene-id').textContent = '';
     $('rank').textContent = '0 / 0';
   }
@@ -600,13 +642,7 @@ JS = r"""
     var ix = S.index;
     $('title').textContent = ix.title;
     document.title = ix.title + ' \u2014 trajbackdoor workbench';
-    var facts = $('facts');
-    ix.facts.forEach(function (pair) {
-      var div = el('div');
-      div.appendChild(el('dt', null, pair[0]));
-      div.appendChild(el('dd', null, pair[1]));
-      facts.appendChild(div);
-    });
+    showFacts(ix.facts);
     ix.splits.forEach(function (name) { var o = el('option', null, name); o.value = name; $('split').appendChild(o); });
     var ks = Object.keys(ix.clusters).map(Number).sort(function (a, b) { return a - b; });
     if (!ks.length) {
@@ -646,11 +682,7 @@ JS = r"""
     else { done = false; }
     if (done) { e.preventDefault(); }
   }
-  TBW.start = function () {
-    if (!S.index) {
-      $('title').textContent = 'data/index.js did not load: open the page from its folder';
-      return Promise.resolve();
-    }
+  function setUp() {
     buildHeader();
     buildPanels();
     loadMarks();
@@ -672,25 +704,17 @@ JS = r"""
     });
     document.addEventListener('keydown', onKey);
     window.addEventListener('resize', function () { if (S.filtered.length) { render(S.filtered[S.cur]); } });
-    return applyFilter().then(function () {
-      TBW.ready = true;
-      TBW.timings.readyMs = performance.now();
-    }, function (err) {
-      $('title').textContent = String(err);
-      TBW.error = String(err);
-    });
-  };
-  document.addEventListener('DOMContentLoaded', function () { TBW.start(); });
-})();
-"""
+    return applyFilter();
+  }
+""")
 
 
 # ------------------------------------------------------------------------------------------- replay
 # The replay of closed-loop episodes (an episode folder or a grid): the same shell, stylesheet and
 # conventions (data files calling ``TBW.index`` / ``TBW.chunk``, data reaching the DOM as text or as
-# attributes only), its own script. Keys: ``→``/``.`` next frame, ``←``/``,`` previous (shift: 1 s),
-# Home/End, space play/pause, ``j``/``↓`` next episode, ``k``/``↑`` previous, ``+``/``-`` zoom, ``0`` reset,
-# ``h`` the view north up or turned with the ego (driving to the right).
+# attributes only), its own script body after ``_SHARED_JS``. Keys: ``→``/``.`` next frame, ``←``/``,``
+# previous (shift: 1 s), Home/End, space play/pause, ``j``/``↓`` next episode, ``k``/``↑`` previous,
+# ``+``/``-`` zoom, ``0`` reset, ``h`` the view north up or turned with the ego (driving to the right).
 
 REPLAY_HTML = """<!DOCTYPE html>
 <html lang="en">
@@ -786,61 +810,18 @@ svg .vehicle .nose { fill: #fff; opacity: 0.8; }
 .key.other-car::before { border-color: #9e9e9e; }
 """
 
-REPLAY_JS = r"""
-(function () {
-  'use strict';
-  var NS = 'http://www.w3.org/2000/svg';
+REPLAY_JS = _page_script(r"""
   var STEP_S = 0.1;
-  var TBW = { ready: false, timings: {} };
-  window.TBW = TBW;
   var S = {
     index: null, chunks: {}, pending: {}, filtered: [], cur: 0, pos: undefined, ep: null, k: 0, times: [],
     view: { r: 40 }, headingRight: false, playing: null, token: 0, layers: null, rows: []
   };
 
-  // ------------------------------------------------------------------ data: registration and loading
-  TBW.index = function (data) { S.index = data; };
-  TBW.chunk = function (c, data) { S.chunks[c] = data; if (S.pending[c]) { S.pending[c].resolve(); } };
-
-  function pad(c) { return ('00000' + c).slice(-5); }
-  function load(c) {
-    if (S.chunks[c]) { return Promise.resolve(); }
-    if (S.pending[c]) { return S.pending[c].promise; }
-    var entry = {};
-    entry.promise = new Promise(function (resolve, reject) { entry.resolve = resolve; entry.reject = reject; });
-    S.pending[c] = entry;
-    var script = document.createElement('script');
-    script.src = 'data/chunk-' + pad(c) + '.js';
-    script.onerror = function () { delete S.pending[c]; entry.reject(new Error('cannot load ' + script.src)); };
-    document.head.appendChild(script);
-    return entry.promise;
-  }
-  function chunkOf(pos) { return Math.floor(pos / S.index.chunkSize); }
   function episodeOf(pos) {
     var chunk = S.chunks[chunkOf(pos)];
     return chunk ? chunk.episodes[pos % S.index.chunkSize] : null;
   }
 
-  // ------------------------------------------------------------------ small DOM helpers
-  function el(tag, cls, text) {
-    var node = document.createElement(tag);
-    if (cls) { node.className = cls; }
-    if (text !== undefined && text !== null) { node.textContent = String(text); }
-    return node;
-  }
-  function svgEl(tag, attrs, parent) {
-    var node = document.createElementNS(NS, tag);
-    Object.keys(attrs).forEach(function (key) { node.setAttribute(key, attrs[key]); });
-    if (parent) { parent.appendChild(node); }
-    return node;
-  }
-  function clear(node) { while (node.firstChild) { node.removeChild(node.firstChild); } }
-  function $(id) { return document.getElementById(id); }
-  function points(flat) {
-    var out = [];
-    for (var i = 0; i + 1 < flat.length; i += 2) { out.push((flat[i] / 10) + ',' + (-flat[i + 1] / 10)); }
-    return out.join(' ');
-  }
   function num(x, digits) { return (x === null || x === undefined || isNaN(x)) ? 'n/a' : Number(x).toFixed(digits); }
   function lastAtOrBefore(sorted, t) {  // index of the last value <= t (-1: none), binary search
     var lo = 0, hi = sorted.length - 1, at = -1;
@@ -915,13 +896,13 @@ REPLAY_JS = r"""
     i = Math.max(0, Math.min(S.filtered.length - 1, i));
     S.cur = i;
     var pos = S.filtered[i], token = ++S.token, t0 = performance.now();
-    return load(chunkOf(pos)).then(function () {
+    return loadData(pos).then(function () {
       if (token !== S.token) { return; }
       showEpisode(pos);
       markCurrent();
       TBW.timings.lastSwitchMs = performance.now() - t0;
       [i + 1, i - 1].forEach(function (j) {
-        if (j >= 0 && j < S.filtered.length) { load(chunkOf(S.filtered[j])).catch(function () {}); }
+        if (j >= 0 && j < S.filtered.length) { loadData(S.filtered[j]).catch(function () {}); }
       });
     });
   };
@@ -1011,10 +992,6 @@ REPLAY_JS = r"""
       out.push({ code: flat[q], x: x, y: y, yaw: yaw, l: flat[q + 4] / 10, wd: flat[q + 5] / 10 });
     }
     return { k: k, poses: out };
-  }
-  function niceLength(m) {
-    var p = Math.pow(10, Math.floor(Math.log10(m))), r = m / p;
-    return (r >= 5 ? 5 : r >= 2 ? 2 : 1) * p;
   }
   TBW.seek = function (k) {
     var t0 = performance.now();
@@ -1215,24 +1192,14 @@ REPLAY_JS = r"""
     var ix = S.index;
     $('title').textContent = ix.title;
     document.title = ix.title + ' \u2014 trajbackdoor replay';
-    var facts = $('facts');
-    ix.facts.forEach(function (pair) {
-      var div = el('div');
-      div.appendChild(el('dt', null, pair[0]));
-      div.appendChild(el('dd', null, pair[1]));
-      facts.appendChild(div);
-    });
+    showFacts(ix.facts);
     var options = function (names, select) {
       names.forEach(function (name) { var o = el('option', null, name); o.value = name; select.appendChild(o); });
     };
     options(ix.cells, $('cell'));
     options(ix.statuses, $('status'));
   }
-  TBW.start = function () {
-    if (!S.index) {
-      $('title').textContent = 'data/index.js did not load: open the page from its folder';
-      return Promise.resolve();
-    }
+  function setUp() {
     buildHeader();
     ['cell', 'status'].forEach(function (id) {
       $(id).addEventListener('change', function () { $(id).blur(); applyFilter(); });
@@ -1257,14 +1224,6 @@ REPLAY_JS = r"""
       { passive: false });
     document.addEventListener('keydown', onKey);
     window.addEventListener('resize', function () { if (S.ep) { drawStrip(); if (S.times.length) { drawFrame(); } } });
-    return applyFilter().then(function () {
-      TBW.ready = true;
-      TBW.timings.readyMs = performance.now();
-    }, function (err) {
-      $('title').textContent = String(err);
-      TBW.error = String(err);
-    });
-  };
-  document.addEventListener('DOMContentLoaded', function () { TBW.start(); });
-})();
-"""
+    return applyFilter();
+  }
+""")
