@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -172,6 +173,48 @@ def test_the_size_guard_refuses_large_files_unless_lifted(tmp_path: Path) -> Non
     assert not (packed_defense / "defense" / "retrained-run").exists()
 
 
+def _file_bytes(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_an_update_adds_what_an_earlier_pack_lacks_and_keeps_what_it_has(
+    tmp_path: Path, brake_grid: tuple[Path, GridSummary]
+) -> None:
+    """A grid packed between sittings: the second sitting's pack adds its new nodes to the first's and
+    leaves the nodes the first had as they were; the result equals a pack made anew."""
+    original, _ = brake_grid
+    fresh = tmp_path / "fresh"
+    pack_results(original, fresh)
+    earlier = tmp_path / "earlier"
+    shutil.copytree(fresh, earlier)
+    # the first sitting's pack lacks a poisoned model and a protocol, and has an older table
+    clean = _clean_training(earlier)
+    poisoned = next(t for t in sorted((earlier / CACHE_DIR / "train").iterdir()) if t != clean)
+    assert (poisoned / PACKED_FILE).exists()  # the update has to write its record of the weights left out
+    shutil.rmtree(poisoned)
+    shutil.rmtree(sorted((earlier / CACHE_DIR / "protocol").iterdir())[0])
+    (earlier / "results.csv").write_text("the first sitting's table\n")
+    # a node the pack has is not rewritten (a file only it holds survives), and a training in progress that
+    # the first pack held is removed now that it is finished
+    (clean / "only-in-the-pack").write_text("kept")
+    os.utime(clean / "node.json", ns=(1_000_000_000, 1_000_000_000))  # a copy over it would change it
+    stale_partial = clean.parent / f".{clean.name}.partial"
+    stale_partial.mkdir()
+    n_finished = sum(1 for _ in fresh.glob(f"{CACHE_DIR}/*/*/node.json"))
+
+    summary = pack_results(original, earlier, update=True)
+
+    assert summary.nodes == {"train": 1, "protocol": 1} and summary.kept_existing == n_finished - 2
+    assert summary.dropped_weights == 1
+    assert (clean / "only-in-the-pack").read_text() == "kept"
+    assert (clean / "node.json").stat().st_mtime_ns == 1_000_000_000
+    (clean / "only-in-the-pack").unlink()
+    assert not stale_partial.exists() and not list(earlier.glob(".update-*"))
+    assert _file_bytes(earlier) == _file_bytes(fresh)
+    again = pack_results(original, earlier, update=True)  # nothing new: nothing written but the records
+    assert again.nodes == {} and again.kept_existing == n_finished and _file_bytes(earlier) == _file_bytes(fresh)
+
+
 def _dataset_key(training: Path) -> str:
     return str(read_node(training.parents[1], "train", training.name)["deps"]["data"]["key"])
 
@@ -183,6 +226,8 @@ def test_pack_refuses_a_folder_that_is_not_a_grid_and_an_existing_target(tmp_pat
     (tmp_path / "out").mkdir()
     with pytest.raises(ConfigError, match="exists"):
         pack_results(tmp_path, tmp_path / "out")
+    with pytest.raises(ConfigError, match="not a pack to update"):
+        pack_results(tmp_path, tmp_path / "out", update=True)
 
 
 def test_the_pack_command_guards_the_size_and_parses_the_weights(

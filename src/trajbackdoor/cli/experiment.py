@@ -122,6 +122,12 @@ def register(app: CliApp) -> None:
             help="Leave finished trainings' weights over --max-file-mb out instead of refusing (recorded: a node "
             "that needs them stops with an error naming them).",
         ),
+        update: bool = typer.Option(
+            False,
+            "--update",
+            help="OUT is an earlier pack: add the nodes it lacks and replace its run records and table; the nodes "
+            "it has are kept as they are (a grid packed between sittings).",
+        ),
     ) -> None:
         """Copy what a grid cannot rebuild (run records, trained models, evaluations) without its datasets.
 
@@ -134,12 +140,20 @@ def register(app: CliApp) -> None:
         kept = () if weights.strip() == "none" else tuple(w.strip() for w in weights.split(",") if w.strip())
         limit = None if no_size_limit else max_file_mb
         summary = pack_results(
-            results, out, partials=partials, weights=kept, max_file_mb=limit, drop_large_weights=drop_large_weights
+            results,
+            out,
+            partials=partials,
+            weights=kept,
+            max_file_mb=limit,
+            drop_large_weights=drop_large_weights,
+            update=update,
         )
         nodes = ", ".join(f"{count} {kind}" for kind, count in sorted(summary.nodes.items())) or "no nodes"
         largest, largest_name = summary.largest_file
+        kept_nodes = f" ({summary.kept_existing} nodes it had kept as they were)" if update else ""
         make_console().print(
-            f"packed {summary.runs} finished runs, {nodes}, {summary.partials} trainings in progress into {out} "
+            f"packed {summary.runs} finished runs, {nodes}, {summary.partials} trainings in progress into {out}"
+            f"{kept_nodes} "
             f"({summary.bytes / 1e6:.1f} MB, largest file {largest / 1e6:.2f} MB {largest_name}; "
             f"{summary.dropped_weights} weight files left out, {summary.dropped_bytes / 1e6:.1f} MB; "
             f"{summary.skipped_rebuilt} datasets left to be rebuilt; {summary.recorded_attacks} trainings given the "

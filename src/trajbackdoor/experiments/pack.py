@@ -39,11 +39,21 @@ best weights alone and record a result without its ``@last`` blocks.
 
 The packed folder is a results folder: ``experiment run --out PACKED`` resumes the grid in it (it
 rebuilds the datasets first), and ``report PACKED`` writes its report, learning curves included.
+
+A grid packed between sittings (``update=True``) adds to an earlier pack what it lacks: the nodes the pack
+does not have, each renamed into place whole (a killed update leaves every node complete or absent), then
+the run records, replaced file by file, and the results table, rebuilt from the merged records (the grid's
+own may predate its last runs: a killed runner writes its table only at its end). A node the pack has is
+kept as it is, never rewritten: the committed store does not churn, and a training packed earlier keeps
+the weights it was packed with (a clean model keeps its last weights even if the new pack would leave them
+out). A training in progress packed earlier (``partials``) is replaced by its newer state, and removed once
+it is finished.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -52,7 +62,7 @@ from pathlib import Path
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.core.io import atomic_directory
 from trajbackdoor.experiments.registry import NODE_FILE, NodeOutput
-from trajbackdoor.experiments.runner import CACHE_DIR
+from trajbackdoor.experiments.runner import CACHE_DIR, write_results_table
 from trajbackdoor.training.config import LAST_CHECKPOINT, WEIGHTS
 
 #: node kinds rebuilt from their configs (seeded, byte-identical), never packed
@@ -86,6 +96,8 @@ class PackSummary:
     recorded_attacks: int = 0
     #: model files (``*.ckpt``, ``*.pt``) left out of finished nodes other than trainings
     dropped_model_files: int = 0
+    #: an update: the finished nodes the earlier pack had, kept as they were
+    kept_existing: int = 0
 
 
 def _files(source: Path, skip: frozenset[str] = frozenset()) -> list[Path]:
@@ -187,8 +199,10 @@ def pack_results(
     weights: Sequence[str] = DEFAULT_WEIGHTS,
     max_file_mb: float | None = DEFAULT_MAX_FILE_MB,
     drop_large_weights: bool = False,
+    update: bool = False,
 ) -> PackSummary:
-    """Copy the part of the results folder ``results`` that its grid cannot rebuild into ``out`` (new).
+    """Copy the part of the results folder ``results`` that its grid cannot rebuild into ``out`` (new; with
+    ``update``, an earlier pack that gets what it lacks, see the module docstring).
 
     ``weights``: the weight files a finished training keeps (of ``best``, ``last``); ``max_file_mb``: refuse
     the pack if a file to copy is larger (None: no limit); ``drop_large_weights``: leave a finished training's
@@ -203,10 +217,14 @@ def pack_results(
         raise ConfigError(f"--weights: unknown weights {', '.join(unknown)}; use some of {', '.join(WEIGHTS)}")
     if not cache.is_dir():
         raise ConfigError(f"{results}: not a results folder of `experiment run` (no {CACHE_DIR}/)")
-    if out.exists():
-        raise ConfigError(f"{out}: exists; pack into a new folder")
+    if update and not (out / CACHE_DIR).is_dir():
+        raise ConfigError(f"{out}: not a pack to update (no {CACHE_DIR}/); leave out --update to pack anew")
+    if not update and out.exists():
+        raise ConfigError(f"{out}: exists; pack into a new folder, or pass --update to add to this pack")
     copies, dropped, summary = _plan(results, partials, weights)
     summary.out = out
+    if update:
+        copies = _new_to(out, results, copies, dropped, summary)
     if drop_large_weights and max_file_mb is not None:
         copies = _drop_large_weights(copies, dropped, summary, max_file_mb)
     sizes = [(source.stat().st_size, str(relative)) for source, relative in copies]
@@ -227,21 +245,84 @@ def pack_results(
                 "(a node that needs them then stops, naming them), or --no-size-limit for a copy between machines "
                 "that is not for git"
             )
-    with atomic_directory(out) as tmp:
-        for source, relative in copies:
-            destination = tmp / relative
-            destination.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(source, destination)
-        for node, names in dropped.items():
-            record = {
-                "dropped": [f"run/{name}" for name in names],
-                "why": "left out by `experiment pack` (--weights, --drop-large-weights); the original folder has them",
-            }
-            (tmp / node / PACKED_FILE).write_text(json.dumps(record, indent=2) + "\n")
-        summary.recorded_attacks = _record_training_data(cache, tmp / CACHE_DIR)
+    if update:
+        for stale in out.glob(".update-*"):  # a killed update's staging folder: never merged, so nothing lost
+            shutil.rmtree(stale, ignore_errors=True)
+        stage = out / f".update-{os.getpid()}"
+        try:
+            summary.recorded_attacks = _write_pack(stage, cache, copies, dropped)
+            _merge_into(stage, out)
+            write_results_table(out)  # the table of the merged records (the grid's may predate its last runs)
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+    else:
+        with atomic_directory(out) as tmp:
+            summary.recorded_attacks = _write_pack(tmp, cache, copies, dropped)
     summary.bytes = sum(size for size, _ in sizes)
     summary.largest_file = max(sizes, default=(0, ""))
     return summary
+
+
+def _write_pack(
+    into: Path, cache: Path, copies: Sequence[tuple[Path, Path]], dropped: Mapping[Path, Sequence[str]]
+) -> int:
+    """Write the planned copies and the records of what was left out into ``into``; the trainings given the record
+    of their training data (:func:`_record_training_data`)."""
+    for source, relative in copies:
+        destination = into / relative
+        destination.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(source, destination)
+    for node, names in dropped.items():
+        record = {
+            "dropped": [f"run/{name}" for name in names],
+            "why": "left out by `experiment pack` (--weights, --drop-large-weights); the original folder has them",
+        }
+        (into / node / PACKED_FILE).write_text(json.dumps(record, indent=2) + "\n")
+    return _record_training_data(cache, into / CACHE_DIR)
+
+
+def _node_of(relative: Path) -> Path | None:
+    """The node folder (``_cache/<kind>/<key>``) a planned copy lies in, or None for a run record or the table."""
+    parts = relative.parts
+    return Path(*parts[:3]) if len(parts) > 3 and parts[0] == CACHE_DIR else None
+
+
+def _new_to(
+    pack: Path, results: Path, copies: list[tuple[Path, Path]], dropped: dict[Path, list[str]], summary: PackSummary
+) -> list[tuple[Path, Path]]:
+    """The planned copies an earlier ``pack`` lacks: not the files of a finished node it has (counted in
+    ``summary.kept_existing``; what the plan would have left out of them is no longer counted)."""
+    planned = {node for node in (_node_of(relative) for _, relative in copies) if node is not None}
+    kept = {node for node in planned if not node.name.startswith(".") and (pack / node).is_dir()}
+    summary.kept_existing = len(kept)
+    for node in kept:
+        kind = node.parts[1]
+        summary.nodes[kind] -= 1
+        if not summary.nodes[kind]:
+            del summary.nodes[kind]
+        names = dropped.pop(node, [])
+        summary.dropped_weights -= len(names)
+        summary.dropped_bytes -= sum((results / node / "run" / name).stat().st_size for name in names)
+    return [(source, relative) for source, relative in copies if _node_of(relative) not in kept]
+
+
+def _merge_into(stage: Path, pack: Path) -> None:
+    """Move the staged nodes into ``pack`` (each renamed whole), then replace its run records and table file by
+    file; a training in progress the pack held is replaced by its newer state, or removed once finished."""
+    staged_cache = stage / CACHE_DIR
+    for node in sorted(staged_cache.glob("*/*")):
+        target = pack / CACHE_DIR / node.parent.name / node.name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if target.exists():  # only a training in progress: the pack's older state of it
+            shutil.rmtree(target)
+        os.replace(node, target)
+    for partial in sorted((pack / CACHE_DIR).glob("*/.*.partial")):
+        if (partial.parent / partial.name.removeprefix(".").removesuffix(".partial") / NODE_FILE).exists():
+            shutil.rmtree(partial)
+    for file in sorted(p for p in stage.rglob("*") if p.is_file() and not p.is_relative_to(staged_cache)):
+        target = pack / file.relative_to(stage)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(file, target)
 
 
 def _record_training_data(cache: Path, packed_cache: Path) -> int:
