@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from attack_data import nuscenes, tiny_sumo
 from trajbackdoor.data.dataset import Dataset, load_dataset
+from trajbackdoor.workbench.browser import Browser, find_chromium
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -47,3 +49,14 @@ def sumo() -> Dataset:
 def nus(scenarionet_dir: Path) -> Dataset:
     """The real nuScenes samples imported from ScenarioNet (once per session)."""
     return load_dataset(nuscenes(scenarionet_dir))
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    """A headless Chromium, 1280 x 800, for the workbench pages (skipped when absent, failing under CI)."""
+    if find_chromium() is None:
+        if os.environ.get("CI"):
+            pytest.fail("chromium missing under CI (apt-get install chromium)")
+        pytest.skip("chromium not installed")
+    with Browser(width_px=1280, height_px=800) as b:
+        yield b

@@ -9,7 +9,6 @@ velocity "run" on the clean data (the clean model).
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 import signal
@@ -29,7 +28,7 @@ from trajbackdoor.data.dataset import Dataset, load_dataset
 from trajbackdoor.defenses.runner import defend_to_directory
 from trajbackdoor.training.config import TrainConfig
 from trajbackdoor.training.trainer import train
-from trajbackdoor.workbench.browser import Browser, find_chromium
+from trajbackdoor.workbench.browser import Browser
 from trajbackdoor.workbench.marks import score_marks
 from trajbackdoor.workbench.page import js_call, page_order, write_page
 from trajbackdoor.workbench.payload import simplified_polylines
@@ -41,16 +40,6 @@ HOSTILE_ID = "<script>window.__pwned=2</script>&amp;<b>id</b>"
 
 def _cli(args: list[str]) -> None:
     main([str(a) for a in args])
-
-
-@pytest.fixture(scope="module")
-def browser() -> Browser:
-    if find_chromium() is None:
-        if os.environ.get("CI"):
-            pytest.fail("chromium missing under CI (apt-get install chromium)")
-        pytest.skip("chromium not installed")
-    with Browser(width_px=1280, height_px=800) as b:
-        yield b
 
 
 @pytest.fixture(scope="module")

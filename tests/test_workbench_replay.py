@@ -9,7 +9,6 @@ predictor name, in a grid folder as ``trajbackdoor closed-loop`` lays it out.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -25,7 +24,7 @@ from trajbackdoor.closed_loop.predictors import constant_velocity
 from trajbackdoor.closed_loop.runner import Cell, write_episode
 from trajbackdoor.core.io import write_json
 from trajbackdoor.data.dataset import SampleConfig
-from trajbackdoor.workbench.browser import Browser, find_chromium
+from trajbackdoor.workbench.browser import Browser
 from trajbackdoor.workbench.episodes import load_replay
 
 #: the shortest episode with a few planning steps: planning starts 2 s after the insertion
@@ -38,16 +37,6 @@ HOSTILE_EPISODE = f"{HOSTILE}-00009"
 
 def _cli(args: list[object]) -> None:
     main([str(a) for a in args])
-
-
-@pytest.fixture(scope="module")
-def browser() -> Browser:
-    if find_chromium() is None:
-        if os.environ.get("CI"):
-            pytest.fail("chromium missing under CI (apt-get install chromium)")
-        pytest.skip("chromium not installed")
-    with Browser(width_px=1280, height_px=800) as b:
-        yield b
 
 
 @pytest.fixture(scope="module")
