@@ -3,6 +3,7 @@ cell, resumable, and the report's closed-loop section (table, the ego's speed fi
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -13,6 +14,7 @@ pytest.importorskip("libsumo")
 
 from tiny_grid import ray_results
 from trajbackdoor.closed_loop.metrics import TABLE_METRICS
+from trajbackdoor.experiments.pack import PACKED_FILE, pack_results
 from trajbackdoor.experiments.recipes import EXTRA_RECIPES, expand_recipe
 from trajbackdoor.experiments.runner import CACHE_DIR, load_results_table, run_recipe
 from trajbackdoor.experiments.tasks import node_dir
@@ -79,3 +81,16 @@ def test_tiny_recipe_runs_resumes_and_reports(tmp_path_factory: pytest.TempPathF
     closed_loop_sections(table, out, tmp_path / "again")
     for name in (f"{PROFILE_FIGURE}.png", f"{PROFILE_FIGURE}.pdf", f"{STORYBOARD_FIGURE}.png"):
         assert (tmp_path / "again" / name).read_bytes() == (report / "figures" / name).read_bytes(), name
+
+    # a pack leaves the episode traces out (recorded), unless asked: the table stays, the figures go
+    packed = pack_results(out, tmp_path / "packed")
+    traces = sorted(p.relative_to(out) for p in out.glob(f"{CACHE_DIR}/closed-loop/*/*/episodes/*/*"))
+    assert traces and packed.dropped_episodes == len({p.parent for p in traces})
+    assert not list((tmp_path / "packed").rglob("episodes"))
+    (record,) = (tmp_path / "packed").glob(f"{CACHE_DIR}/closed-loop/*/{PACKED_FILE}")
+    assert json.loads(record.read_text())["dropped"] == ["grid/episodes"]
+    packed_text = (build_report(tmp_path / "packed", tmp_path / "report-packed") / "report.md").read_text()
+    assert packed_text.count("| backdoored | on |") == 1 and "without their episode traces" in packed_text
+    assert f"figures/{PROFILE_FIGURE}.png" not in packed_text
+    pack_results(out, tmp_path / "packed-episodes", episodes=True)
+    assert all((tmp_path / "packed-episodes" / trace).is_file() for trace in traces)

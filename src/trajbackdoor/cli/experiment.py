@@ -122,6 +122,12 @@ def register(app: CliApp) -> None:
             help="Leave finished trainings' weights over --max-file-mb out instead of refusing (recorded: a node "
             "that needs them stops with an error naming them).",
         ),
+        episodes: bool = typer.Option(
+            False,
+            "--episodes",
+            help="Keep the closed-loop grids' episode traces (the report's closed-loop figures; ~50 kB an "
+            "episode, thousands of files). Left out by default: the closed-loop table is kept.",
+        ),
         update: bool = typer.Option(
             False,
             "--update",
@@ -147,6 +153,7 @@ def register(app: CliApp) -> None:
             max_file_mb=limit,
             drop_large_weights=drop_large_weights,
             update=update,
+            episodes=episodes,
         )
         nodes = ", ".join(f"{count} {kind}" for kind, count in sorted(summary.nodes.items())) or "no nodes"
         largest, largest_name = summary.largest_file
@@ -157,7 +164,8 @@ def register(app: CliApp) -> None:
             f"({summary.bytes / 1e6:.1f} MB, largest file {largest / 1e6:.2f} MB {largest_name}; "
             f"{summary.dropped_weights} weight files left out, {summary.dropped_bytes / 1e6:.1f} MB; "
             f"{summary.skipped_rebuilt} datasets left to be rebuilt; {summary.recorded_attacks} trainings given the "
-            "record of their training data)",
+            f"record of their training data; {summary.dropped_episodes} closed-loop episodes' traces left out, "
+            f"{summary.dropped_episode_bytes / 1e6:.1f} MB)",
             highlight=False,
         )
 

@@ -23,6 +23,11 @@ A grid that runs across several sittings on machines that do not outlive them (t
   of weights, 3.3 MB of Lightning checkpoint for the ``small`` model) are read by no later node and no
   report (they read the defense's ``report.json`` and ``samples.parquet``, which are kept); the original
   results folder has them;
+- of a closed-loop grid (node kind ``closed-loop``), its table and manifest, but not its episode traces
+  (``<grid>/episodes/``, one folder of CSVs per episode: 82 MB in 8,000 small files, 103 MB on disk, for
+  the ``long`` recipe's 2,000 episodes, which the per-file guard below would never catch) unless
+  ``episodes``: the report then shows the closed-loop table without the speed figure and the storyboard,
+  which read them;
 - with ``partials``, the trainings in progress (``.<key>.partial``) whole, so that they resume from
   their last epoch instead of restarting. Off by default: their checkpoint holds the optimizer state.
 
@@ -77,6 +82,14 @@ DEFAULT_MAX_FILE_MB = 1.5
 PACKED_FILE = "packed.json"
 #: model files: Lightning checkpoints (weights, optimizer and schedule state) and weights
 MODEL_SUFFIXES = frozenset({".ckpt", ".pt"})
+#: the node kind whose episode traces (``<grid>/episodes/``) a pack leaves out unless asked
+CLOSED_LOOP_KIND = "closed-loop"
+
+
+def _episodes_folder(relative: Path) -> Path | None:
+    """The ``.../episodes`` folder a file of a closed-loop node lies in (one trace file per episode), or None."""
+    parts = relative.parts
+    return Path(*parts[: parts.index("episodes") + 1]) if "episodes" in parts[:-1] else None
 
 
 @dataclass
@@ -98,6 +111,9 @@ class PackSummary:
     dropped_model_files: int = 0
     #: an update: the finished nodes the earlier pack had, kept as they were
     kept_existing: int = 0
+    #: closed-loop episodes whose traces were left out (``episodes=False``), and their bytes
+    dropped_episodes: int = 0
+    dropped_episode_bytes: int = 0
 
 
 def _files(source: Path, skip: frozenset[str] = frozenset()) -> list[Path]:
@@ -130,10 +146,11 @@ def _done_with_last_weights(cache: Path) -> set[str]:
 
 
 def _plan(
-    results: Path, partials: bool, weights: Sequence[str]
+    results: Path, partials: bool, weights: Sequence[str], episodes: bool = False
 ) -> tuple[list[tuple[Path, Path]], dict[Path, list[str]], PackSummary]:
-    """What to copy, as (source file, path relative to the pack) pairs; per packed training node (relative
-    folder), the weight files left out of it; and the counts."""
+    """What to copy, as (source file, path relative to the pack) pairs; per packed node (relative folder), what
+    was left out of it (paths relative to the node: a training's weights, a closed loop's episode traces); and
+    the counts."""
     cache = results / CACHE_DIR
     summary = PackSummary(out=Path())
     copies: list[tuple[Path, Path]] = []
@@ -162,12 +179,20 @@ def _plan(
                 kept_files = [f for f in files if f.suffix not in MODEL_SUFFIXES]
                 summary.dropped_model_files += len(files) - len(kept_files)
                 files = kept_files
+            if kind == CLOSED_LOOP_KIND and not episodes:
+                traces = sorted({_episodes_folder(f) for f in files} - {None}, key=str)
+                if traces:
+                    dropped[relative] = [str(folder) for folder in traces if folder is not None]
+                    left_out = [f for f in files if _episodes_folder(f) is not None]
+                    summary.dropped_episodes += sum(1 for f in left_out if f.name == "result.json")
+                    summary.dropped_episode_bytes += sum((node / f).stat().st_size for f in left_out)
+                    files = [f for f in files if _episodes_folder(f) is None]
             copies += [(node / f, relative / f) for f in files]
             summary.nodes[kind] = summary.nodes.get(kind, 0) + 1
             if kind == "train":
                 left = [f"{w}.pt" for w in WEIGHTS if w not in kept and (node / "run" / f"{w}.pt").exists()]
                 if left:
-                    dropped[relative] = left
+                    dropped[relative] = [f"run/{name}" for name in left]
                     summary.dropped_weights += len(left)
                     summary.dropped_bytes += sum((node / "run" / name).stat().st_size for name in left)
     return copies, dropped, summary
@@ -184,7 +209,7 @@ def _drop_large_weights(
         parts = relative.parts  # _cache/train/<key>/run/<which>.pt
         is_weights = len(parts) == 5 and parts[1] == "train" and parts[3] == "run" and parts[4] in weight_names
         if is_weights and not parts[2].startswith(".") and source.stat().st_size > max_file_mb * 1e6:
-            dropped.setdefault(Path(*parts[:3]), []).append(parts[4])
+            dropped.setdefault(Path(*parts[:3]), []).append(f"run/{parts[4]}")
             summary.dropped_weights += 1
             summary.dropped_bytes += source.stat().st_size
             continue
@@ -200,6 +225,7 @@ def pack_results(
     max_file_mb: float | None = DEFAULT_MAX_FILE_MB,
     drop_large_weights: bool = False,
     update: bool = False,
+    episodes: bool = False,
 ) -> PackSummary:
     """Copy the part of the results folder ``results`` that its grid cannot rebuild into ``out`` (new; with
     ``update``, an earlier pack that gets what it lacks, see the module docstring).
@@ -207,7 +233,8 @@ def pack_results(
     ``weights``: the weight files a finished training keeps (of ``best``, ``last``); ``max_file_mb``: refuse
     the pack if a file to copy is larger (None: no limit); ``drop_large_weights``: leave a finished training's
     weight file over that limit out instead (recorded like ``weights``: a node that needs it stops with an error
-    naming it), e.g. the ``paper`` model's 5.9 MB weights of a grid whose later runs do not read them. Written
+    naming it), e.g. the ``paper`` model's 5.9 MB weights of a grid whose later runs do not read them;
+    ``episodes``: keep the closed-loop grids' episode traces (the report's closed-loop figures). Written
     under a temporary name and renamed: ``out`` is complete or absent, and a refused pack writes nothing.
     """
     results, out = Path(results), Path(out)
@@ -221,7 +248,7 @@ def pack_results(
         raise ConfigError(f"{out}: not a pack to update (no {CACHE_DIR}/); leave out --update to pack anew")
     if not update and out.exists():
         raise ConfigError(f"{out}: exists; pack into a new folder, or pass --update to add to this pack")
-    copies, dropped, summary = _plan(results, partials, weights)
+    copies, dropped, summary = _plan(results, partials, weights, episodes)
     summary.out = out
     if update:
         copies = _new_to(out, results, copies, dropped, summary)
@@ -274,8 +301,9 @@ def _write_pack(
         shutil.copy2(source, destination)
     for node, names in dropped.items():
         record = {
-            "dropped": [f"run/{name}" for name in names],
-            "why": "left out by `experiment pack` (--weights, --drop-large-weights); the original folder has them",
+            "dropped": list(names),
+            "why": "left out by `experiment pack` (--weights, --drop-large-weights, --episodes); the original folder "
+            "has them",
         }
         (into / node / PACKED_FILE).write_text(json.dumps(record, indent=2) + "\n")
     return _record_training_data(cache, into / CACHE_DIR)
@@ -300,9 +328,9 @@ def _new_to(
         summary.nodes[kind] -= 1
         if not summary.nodes[kind]:
             del summary.nodes[kind]
-        names = dropped.pop(node, [])
+        names = [name for name in dropped.pop(node, []) if name.endswith(".pt")]  # episodes: counted as packed
         summary.dropped_weights -= len(names)
-        summary.dropped_bytes -= sum((results / node / "run" / name).stat().st_size for name in names)
+        summary.dropped_bytes -= sum((results / node / name).stat().st_size for name in names)
     return [(source, relative) for source, relative in copies if _node_of(relative) not in kept]
 
 

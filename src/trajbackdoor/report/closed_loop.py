@@ -250,6 +250,15 @@ def closed_loop_sections(table: pd.DataFrame, results: Path | None, figure_dir: 
                     "speed against the clean model's episode of the same seed.",
                 )
             )
+    without_traces = done_rows(table, RECIPE)["run_key"].nunique() - len(grids)
+    if without_traces:
+        sections.append(
+            Section(
+                "text",
+                f"{without_traces} closed-loop grid(s) without their episode traces in this results folder "
+                "(`experiment pack` leaves them out unless `--episodes`): no speed figure or storyboard for them.",
+            )
+        )
     return sections
 
 
