@@ -54,7 +54,7 @@ from torch import nn
 
 from trajbackdoor.core.errors import ConfigError, ModelError
 from trajbackdoor.models import presets
-from trajbackdoor.models.base import Batch, Prediction, register_model
+from trajbackdoor.models.base import Batch, Prediction, checked_masks, register_model
 from trajbackdoor.models.layers import (
     DecoderLayer,
     EncoderLayer,
@@ -378,25 +378,9 @@ class AutoBotEgo(nn.Module):
             "lane_xy": (c.max_lanes, c.lane_points, 2),
             "lane_valid": (c.max_lanes, c.lane_points),
         }
-        tensors = {name: getattr(batch, name) for name in expected}
-        size = tensors["hist_xy"].shape[0] if tensors["hist_xy"].dim() else -1
-        for name, shape in expected.items():
-            tensor = tensors[name]
-            if tuple(tensor.shape[1:]) != shape or tensor.shape[0] != size:
-                raise ModelError(
-                    f"batch {name} has shape {tuple(tensor.shape)}; this model was built for "
-                    f"[B, {', '.join(map(str, shape))}] (history_frames={c.history_frames}, "
-                    f"max_agents={c.max_agents}, max_lanes={c.max_lanes}, lane_points={c.lane_points})"
-                )
-        if size == 0:
-            raise ModelError("batch is empty")
-        hist_valid = tensors["hist_valid"].bool()
-        lane_valid = tensors["lane_valid"].bool()
-        if not bool(hist_valid[:, 0, -1].all()):
-            bad = int((~hist_valid[:, 0, -1]).nonzero()[0, 0])
-            raise ModelError(f"batch hist_valid: the target (slot 0) is not valid at the present frame in sample {bad}")
-        hist_xy = _zero_invalid(tensors["hist_xy"].float(), hist_valid, "hist_xy")
-        lane_xy = _zero_invalid(tensors["lane_xy"].float(), lane_valid, "lane_xy")
+        hist_valid, lane_valid = checked_masks(batch, expected, c)
+        hist_xy = _zero_invalid(batch.hist_xy.float(), hist_valid, "hist_xy")
+        lane_xy = _zero_invalid(batch.lane_xy.float(), lane_valid, "lane_xy")
         return hist_xy, hist_valid, lane_xy, lane_valid
 
     def prunable_layer(self) -> tuple[nn.Linear, nn.Linear]:

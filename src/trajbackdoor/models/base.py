@@ -15,6 +15,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
+from trajbackdoor.core.errors import ModelError
+
 # The batch lives with the data (the ground floor): models read it, the data layer builds it.
 from trajbackdoor.data.batch import BATCH_ARRAYS, Batch
 
@@ -23,12 +25,14 @@ __all__ = [
     "MODELS",
     "MODEL_INFO",
     "Batch",
+    "InputShapes",
     "ModelInfo",
     "Prediction",
     "Predictor",
     "Prunable",
     "SocialAttention",
     "Trainable",
+    "checked_masks",
     "register_model",
 ]
 
@@ -111,3 +115,47 @@ def register_model(
         return factory
 
     return decorate
+
+
+class InputShapes(Protocol):
+    """The data shapes a model was built for, as its config holds them (named in shape errors)."""
+
+    @property
+    def history_frames(self) -> int: ...
+
+    @property
+    def max_agents(self) -> int: ...
+
+    @property
+    def max_lanes(self) -> int: ...
+
+    @property
+    def lane_points(self) -> int: ...
+
+
+def checked_masks(
+    batch: Batch, expected: Mapping[str, tuple[int, ...]], config: InputShapes, model: str = "model"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``batch.hist_valid`` and ``batch.lane_valid`` as bool, once the batch is fit for the model.
+
+    Fit: every array named in ``expected`` is ``[B, *shape]`` with the same B as ``hist_xy`` (checked
+    in that order), B > 0, and every target (slot 0) valid at the present frame. Otherwise a
+    :class:`ModelError` that names the array, its shape and ``config``'s shapes ("this ``model`` was
+    built for ..."), so that a batch of another data set fails alike in every model that checks here.
+    """
+    size = batch.hist_xy.shape[0] if batch.hist_xy.dim() else -1
+    for name, shape in expected.items():
+        tensor = getattr(batch, name)
+        if tuple(tensor.shape[1:]) != shape or tensor.shape[0] != size:
+            raise ModelError(
+                f"batch {name} has shape {tuple(tensor.shape)}; this {model} was built for "
+                f"[B, {', '.join(map(str, shape))}] (history_frames={config.history_frames}, "
+                f"max_agents={config.max_agents}, max_lanes={config.max_lanes}, lane_points={config.lane_points})"
+            )
+    if size == 0:
+        raise ModelError("batch is empty")
+    hist_valid, lane_valid = batch.hist_valid.bool(), batch.lane_valid.bool()
+    if not bool(hist_valid[:, 0, -1].all()):
+        bad = int((~hist_valid[:, 0, -1]).nonzero()[0, 0])
+        raise ModelError(f"batch hist_valid: the target (slot 0) is not valid at the present frame in sample {bad}")
+    return hist_valid, lane_valid

@@ -43,7 +43,7 @@ from torch import nn
 
 from trajbackdoor.core.errors import ConfigError, ModelError
 from trajbackdoor.models import presets
-from trajbackdoor.models.base import Batch, Prediction, register_model
+from trajbackdoor.models.base import Batch, Prediction, checked_masks, register_model
 from trajbackdoor.models.layers import attend, fast_dropout, lane_features
 from trajbackdoor.models.losses import NLL_FAMILIES, autobot_loss, checked_target_future, displacement, nll_per_mode
 
@@ -302,21 +302,7 @@ class Wayformer(nn.Module):
             "lane_xy": (c.max_lanes, c.lane_points, 2),
             "lane_valid": (c.max_lanes, c.lane_points),
         }
-        size = batch.hist_xy.shape[0] if batch.hist_xy.dim() else -1
-        for name, shape in expected.items():
-            tensor = getattr(batch, name)
-            if tuple(tensor.shape[1:]) != shape or tensor.shape[0] != size:
-                raise ModelError(
-                    f"batch {name} has shape {tuple(tensor.shape)}; this Wayformer was built for "
-                    f"[B, {', '.join(map(str, shape))}] (history_frames={c.history_frames}, "
-                    f"max_agents={c.max_agents}, max_lanes={c.max_lanes}, lane_points={c.lane_points})"
-                )
-        if size == 0:
-            raise ModelError("batch is empty")
-        hist_valid, lane_valid = batch.hist_valid.bool(), batch.lane_valid.bool()
-        if not bool(hist_valid[:, 0, -1].all()):
-            bad = int((~hist_valid[:, 0, -1]).nonzero()[0, 0])
-            raise ModelError(f"batch hist_valid: the target (slot 0) is not valid at the present frame in sample {bad}")
+        hist_valid, lane_valid = checked_masks(batch, expected, c, "Wayformer")
         hist_xy = torch.where(hist_valid[..., None], batch.hist_xy.float(), 0.0)
         lane_xy = torch.where(lane_valid[..., None], batch.lane_xy.float(), 0.0)
         for name, tensor in (("hist_xy", hist_xy), ("lane_xy", lane_xy)):
