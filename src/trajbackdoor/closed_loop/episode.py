@@ -22,12 +22,14 @@ an episode (SUMO's included) makes it a failed episode with the message; the gri
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import os
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -210,9 +212,12 @@ def run_episode(
     """
     sample_config = sample_config or SampleConfig()
     placement = placement or place(config.scenario, env.routes, config.trigger(), seed)
+    episode = functools.partial(
+        _run_episode_here, env, predictor, seed, drive_trigger, config, sample_config, placement
+    )
     if not hasattr(os, "fork"):
-        return _run_episode_here(env, predictor, seed, drive_trigger, config, sample_config, placement)
-    return _run_episode_forked(env, predictor, seed, drive_trigger, config, sample_config, placement)
+        return episode()
+    return _run_forked(episode, seed, placement, config.backend)
 
 
 #: The longest a forked episode may take before it is killed and failed (an episode takes seconds).
@@ -237,16 +242,9 @@ def _read_until(fd: int, deadline: float) -> tuple[bytes, bool]:
                 chunks.append(chunk)
 
 
-def _run_episode_forked(
-    env: Environment,
-    predictor: Predictor,
-    seed: int,
-    drive_trigger: bool,
-    config: EpisodeConfig,
-    sample_config: SampleConfig,
-    placement: Placement,
-) -> EpisodeResult:
-    """:func:`_run_episode_here` in a forked child; its result comes back pickled through a pipe.
+def _run_forked(episode: Callable[[], EpisodeResult], seed: int, placement: Placement, backend: str) -> EpisodeResult:
+    """``episode()`` (:func:`_run_episode_here` with its arguments) in a forked child; its result comes back
+    pickled through a pipe, or a ``failed`` result of ``seed`` and ``placement`` when the child gives none.
 
     The pickle is this process's own child's (trusted). SIGINT/SIGTERM take their default action in the
     child (the CLI's handler signals every descendant and unwinds this process), and the child ends with
@@ -264,7 +262,7 @@ def _run_episode_forked(
     from trajbackdoor.core import processes
 
     start = time.perf_counter()
-    _backend(config.backend)  # imported here, once: loading libsumo starts no simulation (the child stays pristine)
+    _backend(backend)  # imported here, once: loading libsumo starts no simulation (the child stays pristine)
     parent = os.getpid()
     read_fd, write_fd = os.pipe()
     pid = os.fork()
@@ -279,7 +277,7 @@ def _run_episode_forked(
             torch = sys.modules.get("torch")  # loaded by the parent: its OpenMP pool is gone here (see above)
             if torch is not None:
                 torch.set_num_threads(1)
-            result = _run_episode_here(env, predictor, seed, drive_trigger, config, sample_config, placement)
+            result = episode()
             with os.fdopen(write_fd, "wb") as pipe:
                 pipe.write(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))
         except BaseException:
