@@ -231,6 +231,12 @@ class Defense(Generic[OptionsT]):
     def run(self, inputs: DefenseInputs) -> DefenseReport:
         raise NotImplementedError
 
+    def trained_run(self, inputs: DefenseInputs) -> Path:
+        """``inputs.run_dir``, the run a ``needs_run`` defense reads; a :class:`ConfigError` when there is none."""
+        if inputs.run_dir is None:
+            raise ConfigError(f"defense {self.name!r} needs a trained run (--run)")
+        return inputs.run_dir
+
     def write_figures(self, report: DefenseReport, directory: Path) -> list[Path]:
         """Figures of a report (none by default); returns the files written."""
         return []

@@ -163,10 +163,9 @@ class FinePruning(Defense[FinePruningOptions]):
         from trajbackdoor.training.inference import load_run
 
         options = self.options
-        if inputs.run_dir is None:
-            raise ConfigError(f"defense {self.name!r} needs a trained run (--run)")
+        run_dir = self.trained_run(inputs)
         dataset = inputs.dataset
-        model, _ = load_run(inputs.run_dir, dataset)
+        model, _ = load_run(run_dir, dataset)
         prunable_layer(model)
         started = time.perf_counter()
         setting = evaluation_inputs(dataset, inputs.manifest, options)
@@ -203,7 +202,7 @@ class FinePruning(Defense[FinePruningOptions]):
                 records.append(record)
             if share == options.chosen_share:
                 self.repaired = pruned
-        self.run_dir = Path(inputs.run_dir)
+        self.run_dir = Path(run_dir)
         table = pd.DataFrame(records)
         reference = table[(table["pruned_share"] == 0.0) & (table["stage"] == "pruned")]
         chosen = table[(table["pruned_share"] == options.chosen_share) & (table["stage"] == "fine-tuned")]

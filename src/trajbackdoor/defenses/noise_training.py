@@ -19,7 +19,6 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
-from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.defenses.base import Defense, DefenseInputs, DefenseOptions, DefenseReport, register_defense
 from trajbackdoor.defenses.retrain import EffectOptions
 
@@ -45,21 +44,20 @@ class MaskingNoise(Defense[MaskingOptions]):
         from trajbackdoor.defenses.retrain import backdoor_effect, retrain_run, training_calls
 
         options = self.options
-        if inputs.run_dir is None:
-            raise ConfigError(f"defense {self.name!r} needs a trained run (--run)")
+        run_dir = self.trained_run(inputs)
         from trajbackdoor.training.inference import load_run
 
-        load_run(inputs.run_dir, inputs.dataset)  # shapes checked before hours of training
+        load_run(run_dir, inputs.dataset)  # shapes checked before hours of training
         effect = EffectOptions(**options.model_dump(exclude={"noise"}))
         started = time.perf_counter()
         scratch = Path(tempfile.mkdtemp(prefix="trajbackdoor-masking-"))
         try:
-            trained = retrain_run(inputs.run_dir, inputs.dataset.path, scratch / "run", {"noise": options.noise})
+            trained = retrain_run(run_dir, inputs.dataset.path, scratch / "run", {"noise": options.noise})
         except BaseException:
             shutil.rmtree(scratch, ignore_errors=True)
             raise
         train_s = time.perf_counter() - started
-        before = backdoor_effect(inputs.run_dir, inputs.dataset, effect)
+        before = backdoor_effect(run_dir, inputs.dataset, effect)
         after = backdoor_effect(trained, inputs.dataset, effect)
         self.trained = trained
         calls = training_calls(trained)

@@ -86,8 +86,7 @@ class EmbeddingDefense(Defense[EmbeddingOptionsT]):
         from trajbackdoor.training.inference import load_run
 
         options = self.options
-        if inputs.run_dir is None:
-            raise ConfigError(f"defense {self.name!r} needs a trained run (--run)")
+        run_dir = self.trained_run(inputs)
         dataset = inputs.dataset
         rows = inputs.rows()
         if len(rows) < options.pseudo_classes:
@@ -95,7 +94,7 @@ class EmbeddingDefense(Defense[EmbeddingOptionsT]):
                 f"defense {self.name!r}: split {inputs.split!r} of {dataset.path} has {len(rows)} samples, "
                 f"fewer than pseudo_classes = {options.pseudo_classes}"
             )
-        model, _ = load_run(inputs.run_dir, dataset)
+        model, _ = load_run(run_dir, dataset)
         started = time.perf_counter()
         vectors = embeddings(model, dataset, rows, options.batch_size).astype(np.float64)
         labels = dataset_pseudo_classes(dataset, rows, options.pseudo_classes, options.seed)

@@ -234,9 +234,7 @@ class TestTimeDefense(Defense[TestTimeOptionsT]):
         from trajbackdoor.defenses.evaluator import test_time_report
         from trajbackdoor.training.inference import load_run
 
-        if inputs.run_dir is None:
-            raise ConfigError(f"defense {self.name!r} needs a trained run (--run)")
-        model, _ = load_run(inputs.run_dir, inputs.dataset)
+        model, _ = load_run(self.trained_run(inputs), inputs.dataset)
         return test_time_report(self, model, inputs)
 
 
