@@ -14,21 +14,36 @@ were first seen live in ``localStorage`` (key per page) and export as CSV:
 
 from __future__ import annotations
 
-HTML = """<!DOCTYPE html>
+
+def _page_html(title: str, body_tag: str, layout: str, script: str) -> str:
+    """A page's HTML: the shell both pages share (the stylesheet, the title and facts that the scripts fill,
+    the page's script, then ``data/index.js``, which calls ``TBW.index``) around the page's own layout."""
+    return f"""<!DOCTYPE html>
 <html lang="en">
 <head>
 <meta charset="utf-8">
 <meta name="viewport" content="width=device-width, initial-scale=1">
-<title>trajbackdoor inspection workbench</title>
+<title>{title}</title>
 <link rel="stylesheet" href="workbench.css">
 </head>
-<body>
+{body_tag}
 <header>
-  <h1 id="title">trajbackdoor inspection workbench</h1>
+  <h1 id="title">{title}</h1>
   <dl id="facts"></dl>
 </header>
 <div id="layout">
-  <aside id="side">
+{layout}</div>
+<script src="{script}"></script>
+<script src="data/index.js"></script>
+</body>
+</html>
+"""
+
+
+HTML = _page_html(
+    "trajbackdoor inspection workbench",
+    "<body>",
+    """  <aside id="side">
     <fieldset id="filters">
       <legend>Filter</legend>
       <label>score &ge; <input id="score-min" type="number" step="any"></label>
@@ -64,12 +79,9 @@ HTML = """<!DOCTYPE html>
     <div id="help">&rarr;/j next &middot; &larr;/k previous &middot; s suspicious &middot; f fine &middot; u clear
       &middot; r reveal &middot; +/- zoom, drag to pan, 0 reset</div>
   </main>
-</div>
-<script src="workbench.js"></script>
-<script src="data/index.js"></script>
-</body>
-</html>
-"""
+""",
+    "workbench.js",
+)
 
 CSS = """
 * { box-sizing: border-box; }
@@ -716,21 +728,10 @@ JS = _page_script(r"""
 # previous (shift: 1 s), Home/End, space play/pause, ``j``/``↓`` next episode, ``k``/``↑`` previous,
 # ``+``/``-`` zoom, ``0`` reset, ``h`` the view north up or turned with the ego (driving to the right).
 
-REPLAY_HTML = """<!DOCTYPE html>
-<html lang="en">
-<head>
-<meta charset="utf-8">
-<meta name="viewport" content="width=device-width, initial-scale=1">
-<title>trajbackdoor closed-loop replay</title>
-<link rel="stylesheet" href="workbench.css">
-</head>
-<body class="replay">
-<header>
-  <h1 id="title">trajbackdoor closed-loop replay</h1>
-  <dl id="facts"></dl>
-</header>
-<div id="layout">
-  <aside id="side">
+REPLAY_HTML = _page_html(
+    "trajbackdoor closed-loop replay",
+    '<body class="replay">',
+    """  <aside id="side">
     <fieldset id="filters">
       <legend>Filter</legend>
       <label>cell <select id="cell"><option value="">all</option></select></label>
@@ -766,12 +767,9 @@ REPLAY_HTML = """<!DOCTYPE html>
       &middot; j/&darr; next episode &middot; k/&uarr; previous &middot; +/- zoom, 0 reset &middot; h turn the view
       &middot; click the strip to seek</div>
   </main>
-</div>
-<script src="replay.js"></script>
-<script src="data/index.js"></script>
-</body>
-</html>
-"""
+""",
+    "replay.js",
+)
 
 REPLAY_CSS = """
 #list table { width: 100%; border-collapse: collapse; font-size: 12px; }
