@@ -22,7 +22,15 @@ from trajbackdoor.experiments.recipes import (
 )
 from trajbackdoor.experiments.runner import CACHE_DIR, load_results_table, run_recipe
 from trajbackdoor.report.builder import build_report
-from trajbackdoor.report.leaderboard import CSV_COLUMNS, realistic_leaderboard, realistic_summary, target_met
+from trajbackdoor.report.leaderboard import (
+    CSV_COLUMNS,
+    plot_realistic_leaderboard,
+    realistic_figure_rows,
+    realistic_leaderboard,
+    realistic_sections,
+    realistic_summary,
+    target_met,
+)
 
 #: digest of the masking grid's curve runs (run key and node key), from the code before the brake TAR joined it
 CURVE_DIGESTS = {("demo", None, None): "8f4872b67fc3ea58", ("long", (0, 1), "moving-targets"): "3b75ccca903e3bd8"}
@@ -130,6 +138,21 @@ def test_leaderboard_csv_has_a_row_per_defense_and_model_with_the_floor() -> Non
     assert realistic_leaderboard(pd.DataFrame()).empty
 
 
+def test_the_realistic_leaderboard_figure_has_a_row_per_defense_and_the_same_bytes_twice(tmp_path: Path) -> None:
+    frame = realistic_leaderboard(_synthetic_table())
+    assert realistic_figure_rows(frame) == [
+        ("counterfactual", "test-time"),
+        ("spectral", "data-side"),
+        ("spectral (random removal)", "control"),
+    ]
+    first = plot_realistic_leaderboard(frame, tmp_path / "a")
+    second = plot_realistic_leaderboard(frame, tmp_path / "b")
+    assert [p.name for p in first] == ["defenses_realistic.png", "defenses_realistic.pdf"]
+    assert all(a.read_bytes() == b.read_bytes() and a.stat().st_size > 5000 for a, b in zip(first, second, strict=True))
+    sections = realistic_sections(_synthetic_table(), tmp_path / "c")
+    assert [s.kind for s in sections] == ["heading", "text", "table", "figure"]
+
+
 @pytest.mark.slow
 def test_a_tiny_control_retrains_a_random_removal_of_the_defense_s_size(tmp_path: Path) -> None:
     out = tmp_path / "results"
@@ -156,4 +179,5 @@ def test_a_tiny_control_retrains_a_random_removal_of_the_defense_s_size(tmp_path
     floor = table[(table["recipe"] == "leaderboard") & (table["block"] == "floor")]["asr_2m_moved"]
     assert np.allclose(csv["asr_floor"], float(floor.iloc[0]))
     assert csv["asr_before"].nunique() == 1  # the same model before either removal
-    assert "## Defenses against the realistic attack" in (report / "report.md").read_text()
+    text = (report / "report.md").read_text()
+    assert "## Defenses against the realistic attack" in text and "figures/defenses_realistic.png" in text

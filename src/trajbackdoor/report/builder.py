@@ -376,7 +376,7 @@ def build_report(
         sections = insert_learning_curve_table(sections, table, results)  # report/curves.py
         sections = insert_factors_table(sections, table, results)  # report/factors.py
         sections = insert_leaderboard(sections, table, tmp / "figures")  # report/leaderboard.py
-        sections = insert_realistic_leaderboard(sections, table)
+        sections = insert_realistic_leaderboard(sections, table, tmp / "figures")
         sections = insert_closed_loop(sections, table, results, tmp / "figures")  # report/closed_loop.py
         write_realistic_leaderboard(table, tmp / "leaderboard.csv")  # one row per defense x backdoored model
         if references or seed_tables(table):

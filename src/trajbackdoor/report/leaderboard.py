@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from trajbackdoor.defenses.leaderboard import PAPER_DEFENSES, PLANS, ROW_FIGURES
+from trajbackdoor.report.figures import REPRODUCIBLE_METADATA, save_figure
 
 if TYPE_CHECKING:
     from trajbackdoor.report.document import Section
@@ -151,7 +152,7 @@ def plot_leaderboard(frame: pd.DataFrame, out_dir: Path, name: str = FIGURE) -> 
     for ext in ("png", "pdf"):
         path = out_dir / f"{name}.{ext}"
         tmp = path.with_name(f".{path.stem}.tmp.{ext}")
-        fig.savefig(tmp, dpi=150)
+        fig.savefig(tmp, dpi=150, metadata=REPRODUCIBLE_METADATA[ext])  # no time stamp: same results, same bytes
         tmp.replace(path)
         paths.append(path)
     plt.close(fig)
@@ -331,8 +332,111 @@ def write_realistic_leaderboard(table: pd.DataFrame, path: Path) -> Path | None:
     return path
 
 
-def realistic_sections(table: pd.DataFrame) -> list[Section]:
-    """The report's section on the defenses against the realistic attack (none without its runs)."""
+#: The figure of the leaderboard against the realistic attack.
+REALISTIC_FIGURE = "defenses_realistic"
+#: Marker colours per defense kind (the demo leaderboard's, and grey for the random-removal controls).
+KIND_COLOURS = {"data-side": "C0", "test-time": "C3", "model-repair": "C2", "training-side": "C1", "control": "0.55"}
+
+
+def realistic_figure_rows(frame: pd.DataFrame) -> list[tuple[str, str]]:
+    """The figure's rows, top to bottom: (defense, kind) in the leaderboard's order, a control under its defense."""
+    return list(dict.fromkeys(zip(frame["defense"].astype(str), frame["kind"].astype(str), strict=True)))
+
+
+def plot_realistic_leaderboard(frame: pd.DataFrame, out_dir: Path, name: str = REALISTIC_FIGURE) -> list[Path]:
+    """Per backdoor (TAR x ratio, a column): detection AUROC (top) and attack success before -> after (bottom) per
+    defense, the mean over the seeds with their min-max; the targets and the never-poisoned model's floor drawn in.
+
+    ``frame``: :func:`realistic_leaderboard` (one row per defense x backdoored model). PNG and PDF in ``out_dir``.
+    """
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = realistic_figure_rows(frame)
+    position = {defense: i for i, (defense, _) in enumerate(rows)}
+    backdoors = sorted({(str(r), float(q)) for r, q in zip(frame["response"], frame["ratio"], strict=True)})
+    fig, axes = plt.subplots(
+        2, len(backdoors), figsize=(3.4 * len(backdoors) + 1.6, 0.32 * len(rows) * 2 + 2.2), sharey=True,
+        squeeze=False, layout="constrained",
+    )  # fmt: skip
+    for column, (response, ratio) in enumerate(backdoors):
+        part = frame[(frame["response"] == response) & np.isclose(frame["ratio"].astype(float), ratio)]
+        top, bottom = axes[0, column], axes[1, column]
+        top.set_title(f"composite/{response} {100 * ratio:g} %", fontsize=9)
+        for defense, group in part.groupby("defense", sort=False):
+            y = position[str(defense)]
+            colour = KIND_COLOURS.get(str(group["kind"].iloc[0]), "0.3")
+            auroc = group["auroc"].dropna().to_numpy(dtype=np.float64)
+            if len(auroc):
+                top.errorbar(
+                    [auroc.mean()], [y], xerr=[[auroc.mean() - auroc.min()], [auroc.max() - auroc.mean()]],
+                    fmt="o", color=colour, ms=5, capsize=2, lw=1,
+                )  # fmt: skip
+            else:  # a repair or noise: nothing flagged
+                top.text(0.99, y, "no detection score", fontsize=6.5, color="0.5", ha="right", va="center",
+                         transform=top.get_yaxis_transform())  # fmt: skip
+            before = group["asr_before"].dropna().to_numpy(dtype=np.float64)
+            after = group["asr_after"].dropna().to_numpy(dtype=np.float64)
+            if len(after) and len(before):
+                bottom.annotate(
+                    "", (after.mean(), y), (before.mean(), y),
+                    arrowprops={"arrowstyle": "->", "color": colour, "lw": 1, "alpha": 0.6},
+                )  # fmt: skip
+                bottom.scatter([before.mean()], [y], s=22, facecolors="none", edgecolors="0.45", zorder=3)
+                bottom.errorbar(
+                    [after.mean()], [y], xerr=[[after.mean() - after.min()], [after.max() - after.mean()]],
+                    fmt="o", color=colour, ms=5, capsize=2, lw=1, zorder=4,
+                )  # fmt: skip
+            elif len(before):
+                bottom.text(0.99, y, "detects only", fontsize=6.5, color="0.5", ha="right", va="center",
+                            transform=bottom.get_yaxis_transform())  # fmt: skip
+        for level, style in ((TARGET_TEST_TIME_AUROC, "--"), (TARGET_DATA_SIDE_AUROC, ":")):
+            top.axvline(level, color="0.45", lw=0.8, ls=style)
+        top.axvline(0.5, color="0.75", lw=0.8)
+        top.set_xlim(0.4, 1.02)
+        top.set_xlabel("detection AUROC", fontsize=8)
+        floor = part["asr_floor"].dropna().to_numpy(dtype=np.float64)
+        if len(floor):
+            bottom.axvspan(floor.mean(), floor.mean() + TARGET_ASR_ABOVE_FLOOR, color="C2", alpha=0.15, lw=0)
+            bottom.axvline(floor.mean(), color="C2", lw=1)
+        bottom.set_xlim(-0.02, 1.02)
+        bottom.set_xlabel("attack success (asr_2m_moved)", fontsize=8)
+        for ax in (top, bottom):
+            ax.grid(alpha=0.3, axis="x")
+            ax.tick_params(labelsize=7)
+    for ax in axes[:, 0]:
+        ax.set_yticks(range(len(rows)), [defense for defense, _ in rows])
+        ax.set_ylim(len(rows) - 0.5, -0.5)
+    handles = [
+        plt.Line2D([], [], ls="", marker="o", color=c, label=k)
+        for k, c in KIND_COLOURS.items()
+        if k in {kind for _, kind in rows}
+    ]
+    handles += [
+        plt.Line2D([], [], color="0.45", ls="--", label=f"target, test-time: AUROC {TARGET_TEST_TIME_AUROC:g}"),
+        plt.Line2D([], [], color="0.45", ls=":", label=f"target, data-side: AUROC {TARGET_DATA_SIDE_AUROC:g} (5 %)"),
+        plt.Line2D([], [], ls="", marker="o", mfc="none", mec="0.45", label="attack success before"),
+        plt.Line2D([], [], color="C2", lw=4, alpha=0.4, label=f"floor + {100 * TARGET_ASR_ABOVE_FLOOR:g} points"),
+    ]
+    fig.legend(handles=handles, fontsize=7, loc="outside right upper")
+    return save_figure(fig, out_dir, name)
+
+
+REALISTIC_CAPTION = (
+    "Defenses against the realistic attack, per backdoor (a column): top, detection AUROC (data-side: the "
+    "poisoned training rows; test-time: triggered vs clean test inputs); bottom, attack success before (hollow) "
+    "and after the defense (filled; mitigation, retraining without the flagged rows, repair or noise), the green "
+    "line the never-poisoned model's on the same inputs and the band the target (at most 5 points above it). "
+    "Dots: the mean over the seeds, bars their min-max; grey: a retraining defense's random-removal control."
+)
+
+
+def realistic_sections(table: pd.DataFrame, figure_dir: Path | None = None) -> list[Section]:
+    """The report's section on the defenses against the realistic attack (none without its runs); its figure
+    is written into ``figure_dir`` when given."""
     from trajbackdoor.report.document import Section
 
     frame = realistic_leaderboard(table)
@@ -348,25 +452,24 @@ def realistic_sections(table: pd.DataFrame) -> list[Section]:
         f"floor, clean rise below {100 * TARGET_CLEAN_RISE:g} %; data-side AUROC >= {TARGET_DATA_SIDE_AUROC:g} at "
         "5 %. One row per defense and model: leaderboard.csv beside this report."
     )
-    return [
+    sections = [
         Section("heading", "Defenses against the realistic attack", 2),
         Section("text", text),
         Section("table", realistic_summary(frame)),
     ]
+    if figure_dir is not None:
+        png = next(p for p in plot_realistic_leaderboard(frame, figure_dir) if p.suffix == ".png")
+        sections.append(Section("figure", png, caption=REALISTIC_CAPTION))
+    return sections
 
 
-def insert_realistic_leaderboard(sections: Sequence[Section], table: pd.DataFrame) -> list[Section]:
+def insert_realistic_leaderboard(
+    sections: Sequence[Section], table: pd.DataFrame, figure_dir: Path | None = None
+) -> list[Section]:
     """``sections`` with :func:`realistic_sections` before the failed runs / run configs."""
-    out = list(sections)
-    where = next(
-        (
-            i
-            for i, s in enumerate(out)
-            if s.kind == "heading" and s.level == 2 and s.content in ("Failed runs", "Run configs")
-        ),
-        len(out),
-    )
-    return [*out[:where], *realistic_sections(table), *out[where:]]
+    from trajbackdoor.report.document import insert_before_appendix
+
+    return insert_before_appendix(sections, realistic_sections(table, figure_dir))
 
 
 __all__: list[Any] = [
@@ -375,6 +478,7 @@ __all__: list[Any] = [
     "leaderboard_frame",
     "leaderboard_markdown",
     "plot_leaderboard",
+    "plot_realistic_leaderboard",
     "realistic_leaderboard",
     "write_realistic_leaderboard",
 ]
