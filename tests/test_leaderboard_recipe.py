@@ -13,6 +13,9 @@ import pandas as pd
 import pytest
 
 from trajbackdoor.defenses.leaderboard import CONTROL_SUFFIX, PLANS
+from trajbackdoor.defenses.retrain import FILTERED_DATASET
+from trajbackdoor.experiments.pack import FILTERED_DATASET as PACKED_OUT_FILTERED
+from trajbackdoor.experiments.pack import pack_results
 from trajbackdoor.experiments.recipes import (
     FLOOR,
     LEADERBOARD_POINTS,
@@ -181,3 +184,15 @@ def test_a_tiny_control_retrains_a_random_removal_of_the_defense_s_size(tmp_path
     assert csv["asr_before"].nunique() == 1  # the same model before either removal
     text = (report / "report.md").read_text()
     assert "## Defenses against the realistic attack" in text and "figures/defenses_realistic.png" in text
+
+    # a pack keeps what the report and the control read (report.json, samples.parquet), not the datasets the
+    # defense and its control retrained on, nor their retrained weights; its report gives the same rows
+    assert FILTERED_DATASET == PACKED_OUT_FILTERED and (defense / "defense" / FILTERED_DATASET).is_dir()
+    packed = pack_results(out, tmp_path / "packed")
+    assert packed.dropped_filtered_files > 0 and packed.dropped_model_files > 0
+    for node in (defense, control):
+        copy = tmp_path / "packed" / node.relative_to(out)
+        assert not list(copy.rglob(FILTERED_DATASET)) and not list(copy.rglob("*.pt"))
+        assert list(copy.rglob("report.json")) and list(copy.rglob("samples.parquet"))
+    again = build_report(tmp_path / "packed", tmp_path / "report-packed")
+    assert (again / "leaderboard.csv").read_text() == (report / "leaderboard.csv").read_text()

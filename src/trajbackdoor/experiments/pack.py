@@ -22,7 +22,8 @@ A grid that runs across several sittings on machines that do not outlive them (t
   retraining or repairing defense trained (``defense/retrained-run/``, ``defense/repaired-run/``: 1.2 MB
   of weights, 3.3 MB of Lightning checkpoint for the ``small`` model) are read by no later node and no
   report (they read the defense's ``report.json`` and ``samples.parquet``, which are kept); the original
-  results folder has them;
+  results folder has them; so are the datasets they retrained on (``filtered-dataset/``: the training set
+  without the flagged rows, an overlay of 2.5 MB for the ``long`` data, rebuilt by the retraining alone);
 - of a closed-loop grid (node kind ``closed-loop``), its table and manifest, but not its episode traces
   (``<grid>/episodes/``, one folder of CSVs per episode: 82 MB in 8,000 small files, 103 MB on disk, for
   the ``long`` recipe's 2,000 episodes, which the per-file guard below would never catch) unless
@@ -82,6 +83,8 @@ DEFAULT_MAX_FILE_MB = 1.5
 PACKED_FILE = "packed.json"
 #: model files: Lightning checkpoints (weights, optimizer and schedule state) and weights
 MODEL_SUFFIXES = frozenset({".ckpt", ".pt"})
+#: the overlay a retraining defense (or its control) retrained on: read by its retraining alone, 2.5 MB each
+FILTERED_DATASET = "filtered-dataset"
 #: the node kind whose episode traces (``<grid>/episodes/``) a pack leaves out unless asked
 CLOSED_LOOP_KIND = "closed-loop"
 
@@ -109,6 +112,8 @@ class PackSummary:
     recorded_attacks: int = 0
     #: model files (``*.ckpt``, ``*.pt``) left out of finished nodes other than trainings
     dropped_model_files: int = 0
+    #: files of the datasets a retraining defense or its control retrained on (``filtered-dataset/``)
+    dropped_filtered_files: int = 0
     #: an update: the finished nodes the earlier pack had, kept as they were
     kept_existing: int = 0
     #: closed-loop episodes whose traces were left out (``episodes=False``), and their bytes
@@ -179,6 +184,9 @@ def _plan(
                 kept_files = [f for f in files if f.suffix not in MODEL_SUFFIXES]
                 summary.dropped_model_files += len(files) - len(kept_files)
                 files = kept_files
+                derived = [f for f in files if FILTERED_DATASET in f.parts[:-1]]  # what it retrained on
+                summary.dropped_filtered_files += len(derived)
+                files = [f for f in files if FILTERED_DATASET not in f.parts[:-1]]
             if kind == CLOSED_LOOP_KIND and not episodes:
                 traces = sorted({_episodes_folder(f) for f in files} - {None}, key=str)
                 if traces:
