@@ -22,7 +22,7 @@ from typing import Any
 from trajbackdoor.core.errors import ConfigError
 from trajbackdoor.experiments.recipes import Run
 from trajbackdoor.experiments.registry import NODE_FILE
-from trajbackdoor.experiments.runner import CACHE_DIR
+from trajbackdoor.experiments.runner import CACHE_DIR, run_dir, run_finished
 from trajbackdoor.experiments.tasks import Node, node_dir, partial_dir
 
 
@@ -72,10 +72,9 @@ def grid_status(runs: Sequence[Run], out: str | Path) -> GridStatus:
     cache = out / CACHE_DIR
     if not out.is_dir():
         raise ConfigError(f"{out}: no results directory")
-    finished = [(out / run.recipe / run.key / "result.json").exists() for run in runs]
+    finished = [run_finished(out, run) for run in runs]
     failed = [
-        not done and (out / run.recipe / run.key / "error.json").exists()
-        for run, done in zip(runs, finished, strict=True)
+        not done and (run_dir(out, run) / "error.json").exists() for run, done in zip(runs, finished, strict=True)
     ]
     nodes: dict[str, Node] = {}
     for run in runs:
