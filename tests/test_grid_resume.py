@@ -20,7 +20,8 @@ import torch
 from trajbackdoor.experiments.recipes import dataset_node, expand_recipe, filter_runs, get_scale, train_node
 from trajbackdoor.experiments.registry import NODE_FILE
 from trajbackdoor.experiments.runner import CACHE_DIR, run_grid
-from trajbackdoor.experiments.tasks import NodeSpec, execute_node, node_dir, node_done, partial_dir
+from trajbackdoor.experiments.status import grid_status
+from trajbackdoor.experiments.tasks import NodeSpec, execute_node, node_dir, node_done, partial_dir, read_node
 
 #: run one node in a child process (the grid's isolated training), from a spec given as JSON
 CHILD = """
@@ -40,6 +41,21 @@ def _epochs_logged(run: Path) -> int:
         return sum(1 for _ in csv.DictReader(f))
 
 
+def _kill_after_an_epoch(spec: NodeSpec, cache: Path, run: Path) -> int:
+    """Run ``spec`` in a child process, SIGKILL it once ``run`` has checkpointed an epoch; the epochs it had."""
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD, json.dumps(asdict(spec)), str(cache)], start_new_session=True
+    )
+    deadline = time.monotonic() + 300
+    while _epochs_logged(run) < 1:  # kill once an epoch is checkpointed, before the last
+        assert child.poll() is None, "the training finished before it could be killed"
+        assert time.monotonic() < deadline, "no epoch finished in time"
+        time.sleep(0.05)
+    child.send_signal(signal.SIGKILL)
+    child.wait(timeout=30)
+    return _epochs_logged(run)
+
+
 @pytest.mark.slow
 def test_a_killed_training_node_resumes_mid_run_to_the_same_weights(tmp_path: Path) -> None:
     tiny = get_scale("tiny")
@@ -49,17 +65,8 @@ def test_a_killed_training_node_resumes_mid_run_to_the_same_weights(tmp_path: Pa
     execute_node(data.spec(), str(killed_cache))
     shutil.copytree(node_dir(killed_cache, "dataset", data.key), node_dir(straight_cache, "dataset", data.key))
 
-    spec = json.dumps(asdict(train.spec()))
-    child = subprocess.Popen([sys.executable, "-c", CHILD, spec, str(killed_cache)], start_new_session=True)
     partial_run = partial_dir(node_dir(killed_cache, "train", train.key)) / "run"
-    deadline = time.monotonic() + 300
-    while _epochs_logged(partial_run) < 1:  # kill once an epoch is checkpointed, before the last
-        assert child.poll() is None, "the training finished before it could be killed"
-        assert time.monotonic() < deadline, "no epoch finished in time"
-        time.sleep(0.05)
-    child.send_signal(signal.SIGKILL)
-    child.wait(timeout=30)
-    killed_at = _epochs_logged(partial_run)
+    killed_at = _kill_after_an_epoch(train.spec(), killed_cache, partial_run)
     assert 1 <= killed_at < 4 and not node_done(killed_cache, "train", train.key)
 
     execute_node(train.spec(), str(killed_cache))  # the next attempt continues the kept run
@@ -73,6 +80,46 @@ def test_a_killed_training_node_resumes_mid_run_to_the_same_weights(tmp_path: Pa
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     with (resumed / "log.csv").open() as f, (straight / "log.csv").open() as g:
         assert [r["val_minADE_1"] for r in csv.DictReader(f)] == [r["val_minADE_1"] for r in csv.DictReader(g)]
+
+
+@pytest.mark.slow
+def test_a_killed_defense_control_resumes_its_retraining_to_the_same_weights(tmp_path: Path) -> None:
+    """A retraining defense's control (a random removal, retrained: half an hour at the long scale) killed mid-
+    training continues its kept run (``kinds.TRAINING_DIR``) and ends as an uninterrupted one: weights and row."""
+    from trajbackdoor.defenses.leaderboard import CONTROL_SUFFIX
+    from trajbackdoor.experiments.kinds import TRAINING_DIR
+
+    tiny = get_scale("tiny")
+    scale = replace(tiny, train={**tiny.train, "epochs": 4, "limit_train_samples": 1024})
+    runs = expand_recipe("leaderboard", scale)
+    control_run = next(r for r in runs if r.axes["defense"] == f"spectral{CONTROL_SUFFIX}")
+    control = control_run.node
+    killed_cache, straight_cache = tmp_path / "killed" / CACHE_DIR, tmp_path / "straight" / CACHE_DIR
+    for node in control.walk():  # its inputs: the data, the backdoored model, the defense and its retraining
+        if node.key != control.key:
+            execute_node(node.spec(), str(killed_cache))
+            shutil.copytree(node_dir(killed_cache, node.kind, node.key), node_dir(straight_cache, node.kind, node.key))
+
+    partial = partial_dir(node_dir(killed_cache, "defense-control", control.key))
+    killed_at = _kill_after_an_epoch(control.spec(), killed_cache, partial / TRAINING_DIR)
+    assert 1 <= killed_at < 4 and not node_done(killed_cache, "defense-control", control.key)
+    # the status counts the control in progress, its retraining's epochs done (a control costs its defense's time)
+    (status,) = [k for k in grid_status([control_run], tmp_path / "killed").kinds if k.kind == "defense-control"]
+    defense_s = read_node(killed_cache, "defense", control.deps["defense"].key)["elapsed_s"]
+    assert status.in_progress == 1 and status.left_s == pytest.approx((1 - killed_at / 4) * defense_s)
+
+    resumed_record = execute_node(control.spec(), str(killed_cache))  # the next attempt continues the kept run
+    straight_record = execute_node(control.spec(), str(straight_cache))
+    assert not partial.exists()
+    resumed = node_dir(killed_cache, "defense-control", control.key) / "control" / "retrained-run"
+    straight = node_dir(straight_cache, "defense-control", control.key) / "control" / "retrained-run"
+    assert _epochs_logged(resumed) == 4 and not (resumed.parent.parent / TRAINING_DIR).exists()
+    a = torch.load(resumed / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
+    b = torch.load(straight / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    timing = {"seconds", "train_seconds"}
+    row, expected = (r["result"]["blocks"]["leaderboard"] for r in (resumed_record, straight_record))
+    assert {k: v for k, v in row.items() if k not in timing} == {k: v for k, v in expected.items() if k not in timing}
 
 
 class _RecordingExecutor:

@@ -43,17 +43,22 @@ class DefenseInputs:
     """What a data-side defense may look at.
 
     ``manifest`` is the attack record (``dataset.manifest`` for a poisoned dataset, ``None`` for a
-    clean one); defenses use it only for reporting, never for scoring or flagging.
+    clean one); defenses use it only for reporting, never for scoring or flagging. ``training_dir`` is
+    where a defense that trains a model (masking) writes that run, and continues the run a killed
+    attempt left there (a grid node's kept work directory); ``None``: a temporary folder.
     """
 
     dataset: Dataset
     split: str = "train"
     run_dir: Path | None = None
     manifest: pd.DataFrame | None = None
+    training_dir: Path | None = None
 
     @classmethod
-    def from_dataset(cls, dataset: Dataset, split: str = "train", run_dir: Path | None = None) -> DefenseInputs:
-        return cls(dataset=dataset, split=split, run_dir=run_dir, manifest=dataset.manifest)
+    def from_dataset(
+        cls, dataset: Dataset, split: str = "train", run_dir: Path | None = None, training_dir: Path | None = None
+    ) -> DefenseInputs:
+        return cls(dataset=dataset, split=split, run_dir=run_dir, manifest=dataset.manifest, training_dir=training_dir)
 
     def rows(self) -> NDArray[np.int64]:
         """Dataset rows of the split the defense examines."""

@@ -128,8 +128,13 @@ def run_plan(
     out: Path,
     baseline: Mapping[str, Any],
     effect: EffectOptions | None = None,
+    training_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """Run one plan into the folder ``out`` (``defend``'s output, + the retraining); its row (label, defense, kind)."""
+    """Run one plan into the folder ``out`` (``defend``'s output, + the retraining); its row (label, defense, kind).
+
+    ``training_dir``: where a plan that trains (masking, a retraining) keeps its run between attempts, so that
+    a killed one continues (:func:`~trajbackdoor.defenses.retrain.retrain_after_removal`); ``None``: a fresh run.
+    """
     from trajbackdoor.defenses.base import load_defenses
     from trajbackdoor.defenses.runner import defend_to_directory
 
@@ -137,15 +142,18 @@ def run_plan(
     needs_run = load_defenses()[plan.defense].needs_run
     started = time.perf_counter()
     outcome = defend_to_directory(
-        plan.defense, dataset, out, run_dir=run_dir if needs_run else None, options=dict(plan.options)
-    )
+        plan.defense, dataset, out, run_dir=run_dir if needs_run else None, options=dict(plan.options),
+        training_dir=None if plan.retrain else training_dir,
+    )  # fmt: skip
     wall_s = time.perf_counter() - started
-    record = retrain_after_removal(outcome.report, dataset, run_dir, out, effect) if plan.retrain else None
+    retrained = (
+        retrain_after_removal(outcome.report, dataset, run_dir, out, effect, training_dir) if plan.retrain else None
+    )
     report = json.loads((out / "report.json").read_text())
     report.setdefault("summary", {})
     if _number(report["summary"].get("seconds")) is None:  # offroad and clustering time nothing themselves
         report["summary"]["seconds"] = round(wall_s, 3)
-    row = leaderboard_row(kind, report, baseline, record)
+    row = leaderboard_row(kind, report, baseline, retrained)
     return {"label": plan.label, "defense": plan.defense, "kind": kind, "paper": plan.defense in PAPER_DEFENSES, **row}
 
 
@@ -164,15 +172,17 @@ def run_control(
     baseline: Mapping[str, Any],
     effect: EffectOptions | None = None,
     seed: int = 0,
+    training_dir: Path | None = None,
 ) -> dict[str, Any]:
     """The control row of retraining plan ``plan`` whose output folder is ``defense_dir``: as many training rows
     removed at random and the run retrained the same way (:func:`~trajbackdoor.defenses.retrain.random_removal_control`)
-    into ``out``; scored like the plan's own row, labelled ``<label> (random removal)``, kind ``control``."""
+    into ``out``; scored like the plan's own row, labelled ``<label> (random removal)``, kind ``control``.
+    ``training_dir`` as in :func:`run_plan`."""
     from trajbackdoor.defenses.retrain import random_removal_control
 
     if not plan.retrain:
         raise ValueError(f"plan {plan.label!r} does not retrain: it has no random-removal control")
-    outcome = random_removal_control(defense_dir, dataset, run_dir, out, effect, seed)
+    outcome = random_removal_control(defense_dir, dataset, run_dir, out, effect, seed, training_dir)
     row = leaderboard_row("data-side", outcome["report"], baseline, outcome["retrain"])
     return {
         "label": f"{plan.label}{CONTROL_SUFFIX}",

@@ -39,6 +39,7 @@ class MaskingNoise(Defense[MaskingOptions]):
     def __init__(self, options: MaskingOptions | None = None, **values: Any):
         super().__init__(options, **values)
         self.trained: Path | None = None
+        self.scratch: Path | None = None  # the temporary folder of a run without a training_dir
 
     def run(self, inputs: DefenseInputs) -> DefenseReport:
         from trajbackdoor.defenses.retrain import backdoor_effect, retrain_run, training_calls
@@ -50,12 +51,16 @@ class MaskingNoise(Defense[MaskingOptions]):
         load_run(run_dir, inputs.dataset)  # shapes checked before hours of training
         effect = EffectOptions(**options.model_dump(exclude={"noise"}))
         started = time.perf_counter()
-        scratch = Path(tempfile.mkdtemp(prefix="trajbackdoor-masking-"))
-        try:
-            trained = retrain_run(run_dir, inputs.dataset.path, scratch / "run", {"noise": options.noise})
-        except BaseException:
-            shutil.rmtree(scratch, ignore_errors=True)
-            raise
+        overrides = {"noise": options.noise}
+        if inputs.training_dir is not None:  # kept between attempts: a killed one's run continues
+            trained = retrain_run(run_dir, inputs.dataset.path, inputs.training_dir, overrides, resume=True)
+        else:
+            self.scratch = Path(tempfile.mkdtemp(prefix="trajbackdoor-masking-"))
+            try:
+                trained = retrain_run(run_dir, inputs.dataset.path, self.scratch / "run", overrides)
+            except BaseException:
+                shutil.rmtree(self.scratch, ignore_errors=True)
+                raise
         train_s = time.perf_counter() - started
         before = backdoor_effect(run_dir, inputs.dataset, effect)
         after = backdoor_effect(trained, inputs.dataset, effect)
@@ -84,14 +89,15 @@ class MaskingNoise(Defense[MaskingOptions]):
         )
 
     def write_figures(self, report: DefenseReport, directory: Path) -> list[Path]:
-        """Moves the noised run into ``directory/retrained-run`` (its config.yaml keeps the scratch ``out``
-        it was trained in: a run is loaded by its folder, wherever it lies)."""
+        """Moves the noised run into ``directory/retrained-run`` (its config.yaml keeps the ``out`` it
+        was trained in, the scratch folder or the training_dir: a run is loaded by its folder, wherever it lies)."""
         if self.trained is None:
             return []
         from trajbackdoor.defenses.retrain import RETRAINED_RUN
 
         target = directory / RETRAINED_RUN
         shutil.move(str(self.trained), str(target))
-        shutil.rmtree(self.trained.parent, ignore_errors=True)
-        self.trained = None
+        if self.scratch is not None:
+            shutil.rmtree(self.scratch, ignore_errors=True)
+        self.trained = self.scratch = None
         return [target]

@@ -83,16 +83,27 @@ def write_filtered_dataset(
 
 
 def retrain_run(
-    run_dir: str | Path, data: str | Path, out: str | Path, overrides: Mapping[str, Any] | None = None
+    run_dir: str | Path,
+    data: str | Path,
+    out: str | Path,
+    overrides: Mapping[str, Any] | None = None,
+    resume: bool = False,
 ) -> Path:
     """Train the config of ``run_dir`` again on ``data`` into ``out`` (same model, schedule, seed, budget).
 
     ``overrides`` change TrainConfig fields (e.g. ``noise``). The progress bar is off. A clean
-    ``data`` gets no learning curve (it needs a manifest).
+    ``data`` gets no learning curve (it needs a manifest). ``resume``: a run that a killed attempt
+    left in ``out`` continues from its last checkpoint (to the weights of an uninterrupted one); one
+    killed before its first checkpoint starts again.
     """
-    from trajbackdoor.training.config import config_from_mapping, read_config
-    from trajbackdoor.training.trainer import train
+    from trajbackdoor.training.config import LAST_CHECKPOINT, config_from_mapping, read_config
+    from trajbackdoor.training.trainer import resume_run, train
 
+    out = Path(out)
+    if resume and (out / LAST_CHECKPOINT).exists():
+        return Path(resume_run(out))
+    if resume and out.exists():
+        shutil.rmtree(out)
     config = read_config(run_dir)
     values = config.model_dump()
     values.update({"data": Path(data), "out": Path(out), "shapes": None, "progress": False, **dict(overrides or {})})
@@ -165,13 +176,17 @@ def retrain_after_removal(
     run_dir: str | Path,
     out: str | Path,
     options: EffectOptions | None = None,
+    training_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Remove the samples ``report`` flagged, retrain on what is left, measure the backdoor before and after.
 
     Writes into the existing folder ``out`` (a defense's output folder): ``filtered-dataset/`` (the
     overlay), ``retrained-run/`` (removed again if training fails) and ``retrain.json`` (returned):
     removed and poisoned counts of the train split, the effect before (``*_before``: the original
-    run) and after (``*_after``), the training's seconds and model calls.
+    run) and after (``*_after``), the training's seconds and model calls. With ``training_dir`` the
+    retraining runs there, continuing what a killed attempt left (:func:`retrain_run`), and is moved
+    to ``retrained-run/`` when it ends; it must outlive ``out`` (a grid node's kept work directory) and
+    ``out`` must be the same folder each attempt (the run records its data, ``out/filtered-dataset``).
     """
     out = Path(out)
     if not out.is_dir():
@@ -184,11 +199,14 @@ def retrain_after_removal(
     filtered = write_filtered_dataset(dataset, removed, out / FILTERED_DATASET, {"defense": report.defense})
     retrained = check_output_free(out / RETRAINED_RUN)
     train_started = time.perf_counter()
-    try:
-        retrain_run(run_dir, filtered, retrained)
-    except BaseException:
-        shutil.rmtree(retrained, ignore_errors=True)
-        raise
+    if training_dir is not None:
+        shutil.move(str(retrain_run(run_dir, filtered, training_dir, resume=True)), str(retrained))
+    else:
+        try:
+            retrain_run(run_dir, filtered, retrained)
+        except BaseException:
+            shutil.rmtree(retrained, ignore_errors=True)
+            raise
     train_s = time.perf_counter() - train_started
     before = backdoor_effect(run_dir, dataset, options)
     after = backdoor_effect(retrained, dataset, options)
@@ -250,10 +268,12 @@ def random_removal_control(
     out: str | Path,
     options: EffectOptions | None = None,
     seed: int = 0,
+    training_dir: Path | None = None,
 ) -> dict[str, Any]:
     """The control of the retraining defense whose output folder is ``defense_dir``: the same number of rows
     removed at random (:func:`random_removal_report`), retrained and measured by :func:`retrain_after_removal`
-    into the new folder ``out`` (its ``report.json`` with the evaluation against the manifest, and ``retrain.json``).
+    into the new folder ``out`` (its ``report.json`` with the evaluation against the manifest, and ``retrain.json``);
+    ``training_dir`` as there.
 
     Returns the report payload (``report.json``) and the retraining record.
     """
@@ -266,5 +286,5 @@ def random_removal_control(
     evaluation = evaluate_defense_report(control, dataset.manifest)
     extra = {"kind": "data-side", "evaluation": evaluation.to_json() if evaluation is not None else None}
     control.save(out, extra)
-    record = retrain_after_removal(control, dataset, run_dir, out, options)
+    record = retrain_after_removal(control, dataset, run_dir, out, options, training_dir)
     return {"report": {**control.to_json(), **extra}, "retrain": record}

@@ -35,8 +35,11 @@ def defend_to_directory(
     split: str = "train",
     run_dir: Path | None = None,
     options: Mapping[str, Any] | None = None,
+    training_dir: Path | None = None,
 ) -> DefenseOutcome:
     """Run a defense and write its output folder ``out`` (refused if it exists; atomic rename).
+
+    ``training_dir``: where a defense that trains keeps its run between attempts (:class:`DefenseInputs`).
 
     ``out`` holds ``report.json`` (report, dataset, split, code version, and the evaluation against
     the manifest when the dataset is poisoned), ``samples.parquet`` (one row per sample), one CSV per
@@ -46,7 +49,7 @@ def defend_to_directory(
     defense = get_defense(name, options)
     if defense.needs_run and run_dir is None:
         raise ConfigError(f"defense {name!r} needs a trained run (--run)")
-    report = defense.run(DefenseInputs.from_dataset(dataset, split=split, run_dir=run_dir))
+    report = defense.run(DefenseInputs.from_dataset(dataset, split, run_dir, training_dir))
     evaluation = evaluate_defense_report(report, dataset.manifest)
     with atomic_directory(out) as tmp:
         extra = {

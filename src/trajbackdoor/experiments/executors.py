@@ -10,7 +10,7 @@ dependencies' outputs from the cache and write their own there (a poisoned datas
 clean base by absolute path, so the cache cannot be moved once written). Each task
 asks Ray for ``cpus_per_task`` CPUs and pins torch to as many threads.
 
-Nodes of the kinds in :data:`~trajbackdoor.experiments.tasks.ISOLATED_KINDS` (training) run in
+Nodes that train (:func:`~trajbackdoor.experiments.tasks.runs_isolated`: trainings, defenses that train) run in
 a fresh Python process each, started by the worker (see :func:`trajbackdoor.experiments.tasks.execute`),
 so that a resumed grid reproduces an uninterrupted one. The ``inprocess`` executor runs everything in
 the calling process (for debugging); its results may depend on the order of the nodes.

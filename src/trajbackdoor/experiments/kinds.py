@@ -184,9 +184,32 @@ def clustering_kind(ctx: NodeContext) -> dict[str, Any]:
     return {"report": "report.json", "blocks": blocks}
 
 
+#: the folder of a defense node's work directory where a defense that trains (masking, a retraining, a control)
+#: writes its run; the work directory is kept between attempts (``tasks.RESUMABLE_KINDS``), so a killed
+#: attempt's run continues from its last checkpoint instead of starting again (half an hour at the long scale)
+TRAINING_DIR = "training"
+
+
+def defense_trains(config: Mapping[str, Any]) -> bool:
+    """Whether a ``defense`` node of ``config`` trains a model: a retraining after its removal, or a training-side
+    defense (masking). Such a node runs in a fresh process, as a training does (``tasks.runs_isolated``)."""
+    from trajbackdoor.defenses.base import load_defenses
+
+    return bool(config.get("retrain")) or load_defenses()[str(config["defense"])].kind == "training-side"
+
+
+def _fresh_output(ctx: NodeContext, name: str) -> Path:
+    """``name`` in the node's work directory, emptied of what a killed attempt wrote there (its training is kept)."""
+    out = ctx.workdir / name
+    if out.exists():
+        shutil.rmtree(out)
+    return out
+
+
 @register_kind("defense")
 def defense_kind(ctx: NodeContext) -> dict[str, Any]:
-    """One defense of the leaderboard against the node's trained model (``defenses.leaderboard.run_plan``)."""
+    """One defense of the leaderboard against the node's trained model (``defenses.leaderboard.run_plan``); a
+    training it needs resumes in ``TRAINING_DIR``, the rest (scores, evaluations: minutes) is done again."""
     from trajbackdoor.defenses.leaderboard import Plan, run_plan
     from trajbackdoor.defenses.retrain import EffectOptions, backdoor_effect
 
@@ -195,14 +218,17 @@ def defense_kind(ctx: NodeContext) -> dict[str, Any]:
     run_dir = ctx.inputs["model"].file("run")
     effect = EffectOptions(**dict(c.get("effect", {})))
     plan = Plan(str(c["label"]), str(c["defense"]), dict(c.get("options", {})), bool(c.get("retrain", False)))
-    row = run_plan(plan, dataset, run_dir, ctx.workdir / "defense", backdoor_effect(run_dir, dataset, effect), effect)
+    out = _fresh_output(ctx, "defense")
+    row = run_plan(
+        plan, dataset, run_dir, out, backdoor_effect(run_dir, dataset, effect), effect, ctx.workdir / TRAINING_DIR
+    )
     return {"report": "defense/report.json", "kind": row["kind"], "blocks": {"leaderboard": _scalars(row)}}
 
 
 @register_kind("defense-control")
 def defense_control_kind(ctx: NodeContext) -> dict[str, Any]:
     """The control of a retraining defense (its ``defense`` node): a random removal of the same size, retrained
-    the same way (``defenses.leaderboard.run_control``)."""
+    the same way (``defenses.leaderboard.run_control``); its training resumes like a defense node's."""
     from trajbackdoor.defenses.leaderboard import PLANS, run_control
     from trajbackdoor.defenses.retrain import EffectOptions, backdoor_effect
 
@@ -215,7 +241,8 @@ def defense_control_kind(ctx: NodeContext) -> dict[str, Any]:
     effect = EffectOptions(**dict(c.get("effect", {})))
     defense_dir = ctx.inputs["defense"].file("report").parent
     baseline = backdoor_effect(run_dir, dataset, effect)
-    row = run_control(plan, dataset, run_dir, defense_dir, ctx.workdir / "control", baseline, effect, int(c["seed"]))
+    out, training_dir = _fresh_output(ctx, "control"), ctx.workdir / TRAINING_DIR
+    row = run_control(plan, dataset, run_dir, defense_dir, out, baseline, effect, int(c["seed"]), training_dir)
     return {"report": "control/report.json", "kind": row["kind"], "blocks": {"leaderboard": _scalars(row)}}
 
 

@@ -173,9 +173,16 @@ def _folder_medians(cache: Path, groups: set[str]) -> dict[str, float]:
 
 
 def _share_done(node: Node, partial: Path) -> float:
-    """The share of a node in progress that is done: a training's epochs in its log, else nothing."""
-    epochs = node.config.get("train", {}).get("epochs") if node.kind == "train" else None
-    log = partial / "run" / "log.csv"
+    """The share of a node in progress that is done: a training's epochs in its log (a defense's retraining: its
+    model's schedule, in ``kinds.TRAINING_DIR``), else nothing."""
+    from trajbackdoor.experiments.kinds import TRAINING_DIR
+
+    if node.kind == "train":
+        epochs, log = node.config.get("train", {}).get("epochs"), partial / "run" / "log.csv"
+    elif "model" in node.deps:
+        epochs, log = node.deps["model"].config.get("train", {}).get("epochs"), partial / TRAINING_DIR / "log.csv"
+    else:
+        return 0.0
     if not epochs or not log.exists():
         return 0.0
     rows = max(len(log.read_text().splitlines()) - 1, 0)  # a header, then one row per finished epoch

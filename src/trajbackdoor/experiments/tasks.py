@@ -140,8 +140,9 @@ def _temporary_dir(final: Path) -> Path:
 
 #: Node kinds whose work directory survives a kill or a failure (``.<key>.partial``), so that the
 #: next attempt continues it: a training resumes from its last epoch's checkpoint instead of
-#: restarting (hours at the long scale); a closed-loop grid skips the episodes it has done.
-RESUMABLE_KINDS = frozenset({"train", "closed-loop"})
+#: restarting (hours at the long scale), and so does a defense's training (masking, a retraining
+#: after a removal, its control: ``kinds.TRAINING_DIR``); a closed-loop grid skips the episodes it has done.
+RESUMABLE_KINDS = frozenset({"train", "defense", "defense-control", "closed-loop"})
 
 
 def partial_dir(final: Path) -> Path:
@@ -207,8 +208,18 @@ def execute_node(spec: NodeSpec, cache: str, threads: int = 1) -> dict[str, Any]
 #: the environment variable that tells a node process the PID of the worker that started it
 PARENT_ENV = "TRAJBACKDOOR_NODE_PARENT"
 
-#: Node kinds run in a fresh Python process each (see :func:`execute`).
-ISOLATED_KINDS = frozenset({"train"})
+#: Node kinds run in a fresh Python process each (see :func:`execute`); a ``defense`` node too when it
+#: trains (:func:`runs_isolated`).
+ISOLATED_KINDS = frozenset({"train", "defense-control"})
+
+
+def runs_isolated(spec: NodeSpec) -> bool:
+    """Whether :func:`execute` runs ``spec`` in a fresh process: every node that trains a model."""
+    if spec.kind == "defense":
+        from trajbackdoor.experiments.kinds import defense_trains
+
+        return defense_trains(spec.config)
+    return spec.kind in ISOLATED_KINDS
 
 
 class NodeFailed(TrajBackdoorError):
@@ -220,7 +231,7 @@ class NodeFailed(TrajBackdoorError):
 
 
 def execute(spec: NodeSpec, cache: str, threads: int = 1) -> dict[str, Any]:
-    """Run a node the way the executors do: kinds in :data:`ISOLATED_KINDS` in a fresh process.
+    """Run a node the way the executors do: one that trains (:func:`runs_isolated`) in a fresh process.
 
     Why: measured here, a model trained in a process that did other work before (built a dataset,
     trained another model) differs slightly (~1e-3 in its weights) from one trained in a fresh
@@ -228,7 +239,7 @@ def execute(spec: NodeSpec, cache: str, threads: int = 1) -> dict[str, Any]:
     uninterrupted one. A fresh interpreter per training node makes the result a function of the
     node's config alone (on a given machine and library versions).
     """
-    if spec.kind not in ISOLATED_KINDS or node_done(Path(cache), spec.kind, spec.key):
+    if not runs_isolated(spec) or node_done(Path(cache), spec.kind, spec.key):
         return execute_node(spec, cache, threads)
     payload = json.dumps({"spec": asdict(spec), "cache": str(cache), "threads": threads})
     with tempfile.TemporaryDirectory(prefix="trajbackdoor-node-") as tmp:
