@@ -82,6 +82,19 @@ def test_seed_tables_keep_the_points_run_once_for_every_seed() -> None:
         assert len(rows[rows["ratio"] == 0.0]) == len(table[table["ratio"] == 0.0])  # the clean model in each
         assert len(rows[rows["ratio"] == 0.30]) == len(table[table["ratio"] == 0.30])
     assert seed_tables(table[table["seed"] == 0]) == {}  # one seed: nothing to spread
+    assert seed_tables(table, "masking") == {}  # no seeded point of that experiment
+    assert sorted(seed_tables(table, "composite")) == [0, 1, 2]
+
+
+def test_a_finding_of_an_experiment_run_with_one_seed_has_one_seed_beside_a_seeded_grid() -> None:
+    masking = []
+    for noise, trigger in (("none", 2.0), ("mask-agents", 2.4)):  # seed 0 only, beside composite's seeds 0-2
+        for row in _point(0.10, "brake", 0, "moving-targets", trigger, 7.0):
+            masking.append({**row, "recipe": "masking", "noise": noise, "run_key": f"m-{noise}-{row['block']}"})
+    frame = fidelity_table(pd.DataFrame(_long_grid() + masking)).set_index("paper's finding")
+    weakens = frame.loc["at low ratio noise weakens the backdoor"]
+    assert weakens["long: verdict (seed mean)"] == "reproduced"  # 2.4 m with noise > 2.0 m without
+    assert weakens["seeds"] == "one seed"  # was "3 of 3 reproduced": composite's seeds, the same masking rows
 
 
 def test_fidelity_table_judges_every_finding_on_the_realistic_attack_beside_the_reference() -> None:

@@ -25,19 +25,22 @@ from trajbackdoor.report.figures import is_variant_part, table_parts
 HEADING = "Fidelity: every finding of the paper, judged here beside the reference scale"
 
 
-def seed_tables(table: pd.DataFrame) -> dict[int, pd.DataFrame]:
-    """The results table as each seed sees it; {} where no point ran two seeds.
+def seed_tables(table: pd.DataFrame, recipe: str | None = None) -> dict[int, pd.DataFrame]:
+    """The results table as each seed sees it; {} where no point (of ``recipe``, when given) ran two seeds.
 
     A point (one run's axes: recipe, TAR, ratio, ...) with several seeds contributes its seed-``s`` rows
     to seed ``s``'s table; a point run once (the clean model, a 30 % point with seed 0 only) contributes
     its one run to every seed's table, so that each seed's table holds the whole grid and a claim judged
-    on it differs from the mean's only by the seeded points.
+    on it differs from the mean's only by the seeded points. With ``recipe`` the seeds are those of that
+    experiment's seeded points: a claim about masking, run with one seed beside a three-seed composite
+    grid, has one seed, not three that agree by construction.
     """
     if table.empty or "seed" not in table.columns:
         return {}
     axes = [c for c in ("recipe", *AXES) if c in table.columns]
     seeded = table.groupby(axes, dropna=False)["seed"].transform("nunique").to_numpy() > 1
-    seeds = sorted(int(s) for s in table.loc[seeded, "seed"].dropna().unique())
+    own = seeded if recipe is None or "recipe" not in table.columns else seeded & (table["recipe"] == recipe).to_numpy()
+    seeds = sorted(int(s) for s in table.loc[own, "seed"].dropna().unique())
     return {seed: table[~seeded | (table["seed"] == seed).to_numpy()] for seed in seeds}
 
 
@@ -113,7 +116,7 @@ def fidelity_table(
             )
         else:
             mean = claim.judge(part)
-            per_seed = {seed: claim.judge(rows_of_seed) for seed, rows_of_seed in seed_tables(part).items()}
+            per_seed = {seed: claim.judge(rows) for seed, rows in seed_tables(part, claim.experiment).items()}
             row.update(
                 {
                     f"{scale} grid": label or PLAIN,
