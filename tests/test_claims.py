@@ -120,6 +120,27 @@ def test_masking_low_ratio_is_judged_at_10_percent_per_tar() -> None:
     assert _results(rows)["noise does not remove the backdoor"].reproduced is False
 
 
+def test_a_tar_whose_noise_runs_are_not_done_at_the_judged_ratio_leaves_masking_not_judgeable() -> None:
+    """The grid in progress: brake's noises done at 10 %, the curve's only without noise there (its noise runs
+    done at 0 % only). Judged on brake alone, or from a mean over some noises, the claims would read as decided."""
+    rows = []
+    for response in ("brake", "curve"):
+        for ratio in (0.0, 0.10):
+            for noise, trigger in (("none", 2.0), ("mask-agents", 3.0), ("drop-past", 3.5)):
+                if response == "curve" and ratio == 0.10 and noise != "none":
+                    continue
+                rows.append(_row("masking", "trigger", ratio, response, noise=noise, minADE_1=trigger))
+                rows.append(_row("masking", "baseline_trigger", ratio, response, noise=noise, minADE_1=9.0))
+    results = _results(rows)
+    missing = "curve: no run with drop-past, mask-agents at 10 %"
+    assert results["noise does not remove the backdoor"].verdict == f"not judgeable here ({missing})"
+    assert results["at low ratio noise weakens the backdoor"].verdict == f"not judgeable here ({missing})"
+    assert "brake mask-agents@0.1 trigger ADE" in results["noise does not remove the backdoor"].observed
+    done = [r for r in rows if r["response"] == "brake"]  # the grid of one TAR, every noise done: judged
+    assert _results(done)["noise does not remove the backdoor"].reproduced is True
+    assert _results(done)["at low ratio noise weakens the backdoor"].reproduced is True
+
+
 def test_missing_ratio_names_what_the_grid_has() -> None:
     assert missing_ratio([0.0, 0.3], (0.05,)) == "smallest ratio: 30 %"
     assert missing_ratio([0.0, 0.05, 0.3], (0.05,)) is None

@@ -427,16 +427,31 @@ def _masking_responses(table: pd.DataFrame) -> list[str]:
     return sorted(str(r) for r in rows["response"].dropna().unique()) if "response" in rows.columns else []
 
 
+def _masking_noises(table: pd.DataFrame, response: str, ratio: float) -> tuple[list[str], str | None]:
+    """The noises (not ``none``) of ``response``'s masking runs done at ``ratio``, and a note naming those its
+    grid has at another ratio but not there (not run yet, or failed): None when there are none."""
+    rows = done_rows(table, "masking")
+    rows = rows[rows["response"] == response]
+    grid = set(rows["noise"]) - {"none"}
+    done = set(rows.loc[np.isclose(rows["ratio"].astype(float), ratio), "noise"]) - {"none"}
+    missing = sorted(grid - done)
+    note = f"{response}: no run with {', '.join(missing)} at {percent(ratio)}" if missing else None
+    return sorted(done), note
+
+
 def _claim_masking_kept(table: pd.DataFrame) -> ClaimResult:
     verdicts: list[bool | None] = []
+    lacking: list[str] = []
     observed: dict[str, float | None] = {}
-    rows = done_rows(table, "masking")
     for response in _masking_responses(table):
         ratios = ratios_of(table, "masking", response=response)
         if not ratios or max(ratios) <= 0:
             continue
         top = max(ratios)
-        for noise in sorted(set(rows.loc[rows["response"] == response, "noise"]) - {"none"}):
+        noises, note = _masking_noises(table, response, top)
+        if note:  # a noise not yet run there leaves the TAR not judgeable (unless another noise fails)
+            lacking.append(note)
+        for noise in noises:
             axes = {"response": response, "noise": noise, "ratio": top}
             trigger = pick(table, "masking", "trigger", "minADE_1", **axes)
             baseline = pick(table, "masking", "baseline_trigger", "minADE_1", **axes)
@@ -447,8 +462,9 @@ def _claim_masking_kept(table: pd.DataFrame) -> ClaimResult:
                     f"{response} {noise}: clean model trigger ADE": baseline,
                 }
             )
-    return ClaimResult(
-        _all(verdicts) if verdicts else None,
+    return _judged_where_present(
+        verdicts,
+        lacking,
         "per TAR at its largest ratio, for every noise: trigger minADE_1 (vs TAR) < 0.8 x the clean model's (the "
         "backdoor still pulls predictions to the TAR)",
         observed,
@@ -461,7 +477,6 @@ def _claim_masking_weakens(table: pd.DataFrame) -> ClaimResult:
         "minADE_1 > trigger minADE_1 without noise (the backdoor is weaker)"
     )
     ratio = PAPER_MASKING_LOW_RATIO
-    rows = done_rows(table, "masking")
     verdicts: list[bool | None] = []
     lacking: list[str] = []
     observed: dict[str, float | None] = {}
@@ -472,7 +487,10 @@ def _claim_masking_weakens(table: pd.DataFrame) -> ClaimResult:
         if note := missing_ratio(ratios, (ratio,)):
             lacking.append(f"{response}: {note}")
             continue
-        noises = sorted(set(rows.loc[rows["response"] == response, "noise"]) - {"none"})
+        noises, partial = _masking_noises(table, response, ratio)
+        if partial:  # a mean over some of the noises is not the finding's
+            lacking.append(partial)
+            continue
         noisy = [pick(table, "masking", "trigger", "minADE_1", response=response, noise=n, ratio=ratio) for n in noises]
         plain = pick(table, "masking", "trigger", "minADE_1", response=response, noise="none", ratio=ratio)
         known = [v for v in noisy if v is not None]
