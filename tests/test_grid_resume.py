@@ -90,7 +90,7 @@ def test_a_killed_defense_control_resumes_its_retraining_to_the_same_weights(tmp
     from trajbackdoor.experiments.kinds import TRAINING_DIR
 
     tiny = get_scale("tiny")
-    scale = replace(tiny, train={**tiny.train, "epochs": 4, "limit_train_samples": 1024})
+    scale = replace(tiny, train={**tiny.train, "epochs": 2, "limit_train_samples": 1024})  # killed after epoch 1
     runs = expand_recipe("leaderboard", scale)
     control_run = next(r for r in runs if r.axes["defense"] == f"spectral{CONTROL_SUFFIX}")
     control = control_run.node
@@ -102,18 +102,18 @@ def test_a_killed_defense_control_resumes_its_retraining_to_the_same_weights(tmp
 
     partial = partial_dir(node_dir(killed_cache, "defense-control", control.key))
     killed_at = _kill_after_an_epoch(control.spec(), killed_cache, partial / TRAINING_DIR)
-    assert 1 <= killed_at < 4 and not node_done(killed_cache, "defense-control", control.key)
+    assert killed_at == 1 and not node_done(killed_cache, "defense-control", control.key)
     # the status counts the control in progress, its retraining's epochs done (a control costs its defense's time)
     (status,) = [k for k in grid_status([control_run], tmp_path / "killed").kinds if k.kind == "defense-control"]
     defense_s = read_node(killed_cache, "defense", control.deps["defense"].key)["elapsed_s"]
-    assert status.in_progress == 1 and status.left_s == pytest.approx((1 - killed_at / 4) * defense_s)
+    assert status.in_progress == 1 and status.left_s == pytest.approx((1 - killed_at / 2) * defense_s)
 
     resumed_record = execute_node(control.spec(), str(killed_cache))  # the next attempt continues the kept run
     straight_record = execute_node(control.spec(), str(straight_cache))
     assert not partial.exists()
     resumed = node_dir(killed_cache, "defense-control", control.key) / "control" / "retrained-run"
     straight = node_dir(straight_cache, "defense-control", control.key) / "control" / "retrained-run"
-    assert _epochs_logged(resumed) == 4 and not (resumed.parent.parent / TRAINING_DIR).exists()
+    assert _epochs_logged(resumed) == 2 and not (resumed.parent.parent / TRAINING_DIR).exists()
     a = torch.load(resumed / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
     b = torch.load(straight / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
