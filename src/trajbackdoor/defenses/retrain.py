@@ -199,17 +199,19 @@ def retrain_after_removal(
     filtered = write_filtered_dataset(dataset, removed, out / FILTERED_DATASET, {"defense": report.defense})
     retrained = check_output_free(out / RETRAINED_RUN)
     train_started = time.perf_counter()
-    if training_dir is not None:
-        shutil.move(str(retrain_run(run_dir, filtered, training_dir, resume=True)), str(retrained))
+    if training_dir is not None:  # measured where it trained, moved last: a kill before that keeps the run
+        trained = retrain_run(run_dir, filtered, training_dir, resume=True)
     else:
         try:
-            retrain_run(run_dir, filtered, retrained)
+            trained = retrain_run(run_dir, filtered, retrained)
         except BaseException:
             shutil.rmtree(retrained, ignore_errors=True)
             raise
     train_s = time.perf_counter() - train_started
     before = backdoor_effect(run_dir, dataset, options)
-    after = backdoor_effect(retrained, dataset, options)
+    after = backdoor_effect(trained, dataset, options)
+    if training_dir is not None:
+        shutil.move(str(trained), str(retrained))
     left = load_dataset(filtered).split_indices("train")
     record: dict[str, Any] = {
         "defense": report.defense,
