@@ -1,0 +1,40 @@
+data: /work/results-long/_cache/poison/f00050d7b54cfbeb/dataset
+out: /work/results-long/_cache/train/.611620d3f2e1999d.partial/run
+model: autobot-ego
+preset: small
+modes: 1
+model_options: {}
+epochs: 60
+batch_size: 64
+lr: 0.00075
+adam_eps: 0.0001
+lr_milestones:
+- 10
+- 20
+- 30
+- 40
+- 50
+lr_gamma: 0.5
+grad_clip_norm: 5.0
+seed: 0
+noise: mask-agents
+mirror: false
+mirror_probability: 0.5
+monitor: minADE_5
+train_split: train
+val_split: val
+limit_train_samples: null
+limit_val_samples: 1000
+accelerator: cpu
+devices: 1
+num_workers: 0
+deterministic: true
+progress: false
+learning_curve_samples: 500
+learning_curve_seed: 0
+shapes:
+  history_frames: 5
+  future_frames: 12
+  max_agents: 8
+  max_lanes: 64
+  lane_points: 20
